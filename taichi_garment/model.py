@@ -1,0 +1,291 @@
+"""Model (static data on the device), State (positions, velocities) and Control (inputs).
+
+Everything Taichi-side is a ``ti.ndarray``: unlike fields, ndarrays can be allocated at
+any time, so several Models live in one process (one per candidate scene, say).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import taichi as ti
+
+from taichi_garment import runtime
+from taichi_garment.builder import ModelData
+
+MAX_GRIPPERS = 8
+
+
+def _ndarray(values: np.ndarray, dtype, vec: int | None = None):
+    """Upload ``values`` into a new ndarray (at least one element, so empty sets work)."""
+    values = np.asarray(values)
+    n = max(int(values.shape[0]), 1)
+    if vec is None:
+        arr = ti.ndarray(dtype, shape=n)
+        host = np.zeros(n, dtype=_NP[dtype])
+    else:
+        arr = ti.ndarray(ti.types.vector(vec, dtype), shape=n)
+        host = np.zeros((n, vec), dtype=_NP[dtype])
+    host[: values.shape[0]] = values
+    arr.from_numpy(host)
+    return arr
+
+
+_NP = {ti.f32: np.float32, ti.i32: np.int32}
+
+
+class Model:
+    """Static simulation data uploaded from a :class:`~taichi_garment.builder.ModelData`.
+
+    Host copies stay available as ``model.data`` (numpy). Attributes ending in ``_d`` are
+    device ndarrays used by the kernels.
+    """
+
+    def __init__(self, data: ModelData):
+        from taichi_garment.colliders import ColliderSet
+
+        self.generation = runtime.require_init()
+        self.data = data
+        n = data.num_particles
+        inv_mass = np.where(data.masses > 0, 1.0 / np.maximum(data.masses, 1e-30), 0.0)
+        self.inv_mass_d = _ndarray(inv_mass, ti.f32)
+        self.rest_d = _ndarray(data.rest_positions, ti.f32, 3)
+        self.garment_d = _ndarray(data.particle_garment, ti.i32)
+        self.radius_d = _ndarray(data.contact_radius, ti.f32)
+        self.thickness_d = _ndarray(data.collider_thickness, ti.f32)
+        self.friction_d = _ndarray(data.particle_friction, ti.f32, 2)
+        self.spring_pairs_d = _ndarray(data.spring_pairs, ti.i32, 2)
+        self.spring_params_d = _ndarray(
+            np.stack(
+                [data.spring_rest_length, data.spring_compliance, data.spring_damping], axis=1
+            ),
+            ti.f32,
+            3,
+        )
+        # Kernels unroll the colour loop at compile time; padding the colour count to a
+        # multiple of 8 (empty colours cost a few microseconds) keeps compiled variants few.
+        self.num_colors = -(-data.num_colors // 8) * 8
+        offsets = data.spring_color_offsets
+        padded = np.concatenate([offsets, np.full(self.num_colors - data.num_colors, offsets[-1])])
+        self.color_offsets_d = _ndarray(padded, ti.i32)
+        self.excl_offsets_d = _ndarray(data.contact_exclusion_offsets, ti.i32)
+        self.excl_indices_d = _ndarray(data.contact_exclusion_indices, ti.i32)
+        self.colliders = ColliderSet.from_colliders(list(data.colliders)).upload()
+        self.num_particles = n
+        self.num_garments = data.num_garments
+        self.num_springs = data.num_springs
+        self.gravity = tuple(float(g) for g in data.gravity)
+        self.max_contact_radius = float(data.contact_radius.max())
+
+    # Convenience views of the host data -------------------------------------------------
+    @property
+    def particle_offsets(self) -> np.ndarray:
+        """(G+1,) int: garment g owns particles ``[o[g], o[g+1])``."""
+        return self.data.particle_offsets
+
+    @property
+    def garment_names(self) -> tuple[str, ...]:
+        return self.data.garment_names
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """(F,3) int32 global particle indices."""
+        return self.data.triangles
+
+    def garment_slice(self, g: int) -> slice:
+        o = self.data.particle_offsets
+        return slice(int(o[g]), int(o[g + 1]))
+
+    def state(self, positions=None) -> State:
+        """A new State at ``positions`` (N,3) m (default: the builder's vertices), at rest."""
+        return State(self, self.data.rest_positions if positions is None else positions)
+
+    def control(self) -> Control:
+        return Control(self)
+
+    def check(self) -> None:
+        runtime.check_generation(self.generation, "Model")
+
+
+class State:
+    """Particle positions (N,3) m and velocities (N,3) m/s on the device."""
+
+    def __init__(self, model: Model, positions):
+        self.model = model
+        n = model.num_particles
+        self.x = ti.ndarray(ti.math.vec3, shape=n)
+        self.v = ti.ndarray(ti.math.vec3, shape=n)
+        self.set_positions(positions)
+        self.set_velocities(np.zeros((n, 3)))
+
+    def positions(self) -> np.ndarray:
+        """(N,3) float32 copy, m."""
+        return self.x.to_numpy()
+
+    def velocities(self) -> np.ndarray:
+        """(N,3) float32 copy, m/s."""
+        return self.v.to_numpy()
+
+    def set_positions(self, positions) -> None:
+        self.x.from_numpy(self._checked(positions, "positions"))
+
+    def set_velocities(self, velocities) -> None:
+        self.v.from_numpy(self._checked(velocities, "velocities"))
+
+    def assign(self, other: State) -> None:
+        """Copy another State of the same model into this one."""
+        self.x.copy_from(other.x)
+        self.v.copy_from(other.v)
+
+    def _checked(self, a, what: str) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float32)
+        if a.shape != (self.model.num_particles, 3):
+            raise ValueError(f"{what} must be ({self.model.num_particles}, 3), got {a.shape}")
+        return np.ascontiguousarray(a)
+
+
+@dataclasses.dataclass
+class Gripper:
+    """A kinematic handle that carries the particles it grasped (rigid translation).
+
+    The handle moves through its waypoints at ``speed`` m/s; attached particles keep their
+    offset from the handle. Use through :class:`Control`.
+    """
+
+    index: int
+    position: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    waypoints: list = dataclasses.field(default_factory=list)
+    speed: float = 0.3
+    active: bool = False
+
+    @property
+    def moving(self) -> bool:
+        return bool(self.waypoints)
+
+
+class Control:
+    """Inputs to the solver: grippers, and which garments take part in the simulation.
+
+    Host-side numpy arrays are the truth; the device copies are refreshed by the solver
+    when they change, so snapshots are plain numpy.
+    """
+
+    def __init__(self, model: Model):
+        self.model = model
+        n = model.num_particles
+        self.attach = np.full(n, -1, dtype=np.int32)
+        self.attach_offset = np.zeros((n, 3), dtype=np.float32)
+        self.garment_enabled = np.ones(model.num_garments, dtype=bool)
+        self.grippers: list[Gripper] = []
+        self.attach_d = ti.ndarray(ti.i32, shape=n)
+        self.attach_offset_d = ti.ndarray(ti.math.vec3, shape=n)
+        self.enabled_d = ti.ndarray(ti.i32, shape=n)
+        self.handle_d = ti.ndarray(ti.math.vec3, shape=(2, MAX_GRIPPERS))
+        self._dirty = True
+
+    # Garments ---------------------------------------------------------------------------
+    def set_garment_enabled(self, garment: int, enabled: bool) -> None:
+        """Freeze a garment out of the simulation (no motion, no contact) or bring it back."""
+        self.garment_enabled[garment] = bool(enabled)
+        self._dirty = True
+
+    # Grippers ---------------------------------------------------------------------------
+    def add_gripper(self, position=(0.0, 0.0, 0.0), speed: float = 0.3) -> Gripper:
+        if len(self.grippers) >= MAX_GRIPPERS:
+            raise ValueError(f"at most {MAX_GRIPPERS} grippers")
+        if speed <= 0:
+            raise ValueError("gripper speed must be > 0 m/s")
+        g = Gripper(len(self.grippers), np.asarray(position, dtype=np.float64).copy(), [], speed)
+        self.grippers.append(g)
+        return g
+
+    def grasp(self, gripper: Gripper, state: State, point, radius: float) -> np.ndarray:
+        """Attach every enabled particle within ``radius`` m of ``point`` (any garment).
+
+        The handle jumps to ``point``. Returns the attached particle indices.
+        """
+        if radius <= 0:
+            raise ValueError("grasp radius must be > 0 m")
+        point = np.asarray(point, dtype=np.float64).reshape(3)
+        x = state.positions().astype(np.float64)
+        enabled = self.garment_enabled[self.model.data.particle_garment]
+        near = np.flatnonzero((np.linalg.norm(x - point, axis=1) <= radius) & enabled)
+        self.release(gripper)
+        gripper.position = point.copy()
+        gripper.active = near.size > 0
+        self.attach[near] = gripper.index
+        self.attach_offset[near] = (x[near] - point).astype(np.float32)
+        self._dirty = True
+        return near
+
+    def release(self, gripper: Gripper) -> None:
+        held = self.attach == gripper.index
+        self.attach[held] = -1
+        self.attach_offset[held] = 0.0
+        gripper.active = False
+        self._dirty = True
+
+    def move_to(self, gripper: Gripper, target, speed: float | None = None) -> None:
+        """Queue a straight move of the handle to ``target`` (3,) m at ``speed`` m/s."""
+        self.follow(gripper, [target], speed)
+
+    def follow(self, gripper: Gripper, waypoints, speed: float | None = None) -> None:
+        """Queue waypoints (K,3) m, visited in order at ``speed`` m/s."""
+        wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
+        if not np.all(np.isfinite(wp)):
+            raise ValueError("waypoints must be finite")
+        if speed is not None:
+            if speed <= 0:
+                raise ValueError("gripper speed must be > 0 m/s")
+            gripper.speed = float(speed)
+        gripper.waypoints.extend(p.copy() for p in wp)
+
+    def held_particles(self, gripper: Gripper) -> np.ndarray:
+        return np.flatnonzero(self.attach == gripper.index)
+
+    def advance(self, dt: float) -> np.ndarray:
+        """Move every handle along its waypoints for ``dt`` s; return (2,MAX_GRIPPERS,3)
+        handle positions at the start and end of the frame."""
+        ends = np.zeros((2, MAX_GRIPPERS, 3), dtype=np.float32)
+        for g in self.grippers:
+            ends[0, g.index] = g.position
+            budget = g.speed * dt
+            while g.waypoints and budget > 0:
+                delta = g.waypoints[0] - g.position
+                dist = float(np.linalg.norm(delta))
+                if dist <= budget:
+                    g.position = g.waypoints.pop(0).copy()
+                    budget -= dist
+                else:
+                    g.position = g.position + delta * (budget / dist)
+                    budget = 0.0
+            ends[1, g.index] = g.position
+        return ends
+
+    def sync(self) -> None:
+        """Refresh the device copies of the attachment and enable masks if they changed."""
+        if not self._dirty:
+            return
+        self.attach_d.from_numpy(self.attach)
+        self.attach_offset_d.from_numpy(self.attach_offset)
+        enabled = self.garment_enabled[self.model.data.particle_garment].astype(np.int32)
+        self.enabled_d.from_numpy(enabled)
+        self._dirty = False
+
+    # Snapshots --------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        return dict(
+            attach=self.attach.copy(),
+            attach_offset=self.attach_offset.copy(),
+            garment_enabled=self.garment_enabled.copy(),
+            grippers=copy.deepcopy(self.grippers),
+        )
+
+    def restore(self, snap: dict) -> None:
+        self.attach[:] = snap["attach"]
+        self.attach_offset[:] = snap["attach_offset"]
+        self.garment_enabled[:] = snap["garment_enabled"]
+        self.grippers = copy.deepcopy(snap["grippers"])
+        self._dirty = True

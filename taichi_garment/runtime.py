@@ -1,0 +1,131 @@
+"""Taichi runtime lifecycle: the one place that calls ``ti.init``.
+
+Importing taichi_garment never initialises Taichi; call :func:`init` first. ``ti.init``
+wipes every Taichi allocation, so each Model/State records the runtime generation it was
+built in and refuses to run in a later one (see :func:`check_generation`).
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+
+import taichi as ti
+
+
+class Arch(enum.Enum):
+    """Compute backend. AUTO picks a GPU when Taichi finds one, else the CPU."""
+
+    AUTO = "auto"
+    CPU = "cpu"
+    GPU = "gpu"
+    CUDA = "cuda"
+    VULKAN = "vulkan"
+    METAL = "metal"
+
+
+_TI_ARCH = {
+    Arch.CPU: "cpu",
+    Arch.GPU: "gpu",
+    Arch.CUDA: "cuda",
+    Arch.VULKAN: "vulkan",
+    Arch.METAL: "metal",
+}
+
+_generation = 0
+_arch: Arch | None = None
+
+
+class NotInitializedError(RuntimeError):
+    """Raised when a Taichi-side object is used before :func:`init`."""
+
+
+def init(
+    arch: str | Arch = Arch.AUTO,
+    *,
+    seed: int = 0,
+    debug: bool = False,
+    num_threads: int | None = None,
+    offline_cache: bool = True,
+    log_level: str = "warn",
+) -> Arch:
+    """Initialise (or re-initialise) the Taichi runtime and return the arch in use.
+
+    Args:
+        arch: "auto", "cpu", "gpu", "cuda", "vulkan" or "metal" (or an :class:`Arch`).
+            "auto" tries a GPU and falls back to the CPU; an explicit GPU arch that
+            Taichi cannot start raises ``RuntimeError``.
+        seed: seed of Taichi's in-kernel RNG (the solver itself draws no random numbers).
+        debug: Taichi debug mode (bounds checks; slow).
+        num_threads: CPU threads; default all cores.
+        offline_cache: keep compiled kernels on disk so later processes start fast.
+        log_level: Taichi log level.
+
+    Re-initialising invalidates every Model, State and Control built before.
+    """
+    global _generation, _arch
+    try:
+        requested = arch if isinstance(arch, Arch) else Arch(str(arch).lower())
+    except ValueError:
+        valid = ", ".join(a.value for a in Arch)
+        raise ValueError(f"unknown arch {arch!r}; valid: {valid}") from None
+    kwargs = dict(
+        random_seed=int(seed),
+        debug=bool(debug),
+        offline_cache=bool(offline_cache),
+        log_level=getattr(ti, log_level.upper(), ti.WARN),
+        default_fp=ti.f32,
+        default_ip=ti.i32,
+    )
+    if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
+        num_threads = int(os.environ["TAICHI_GARMENT_THREADS"])
+    if num_threads is not None:
+        kwargs["cpu_max_num_threads"] = int(num_threads)
+    target = ti.gpu if requested is Arch.AUTO else getattr(ti, _TI_ARCH[requested])
+    ti.init(arch=target, **kwargs)
+    actual = ti.lang.impl.current_cfg().arch
+    if requested not in (Arch.AUTO, Arch.CPU) and actual in (ti.x64, ti.arm64):
+        raise RuntimeError(f"arch {requested.value!r} requested but Taichi found no such device")
+    _arch = Arch.CPU if actual in (ti.x64, ti.arm64) else _arch_from_ti(actual)
+    _generation += 1
+    return _arch
+
+
+def _arch_from_ti(actual) -> Arch:
+    for arch, name in _TI_ARCH.items():
+        if arch is not Arch.GPU and actual == getattr(ti, name, None):
+            return arch
+    return Arch.GPU
+
+
+def current_arch() -> Arch:
+    """The arch of the running runtime; raises :class:`NotInitializedError` before init."""
+    require_init()
+    assert _arch is not None
+    return _arch
+
+
+def is_initialized() -> bool:
+    return _generation > 0
+
+
+def require_init() -> int:
+    """Return the current runtime generation, or raise a one-line error before init."""
+    if _generation == 0:
+        raise NotInitializedError("Taichi is not initialised: call taichi_garment.init() first")
+    return _generation
+
+
+def check_generation(generation: int, what: str = "object") -> None:
+    """Raise if ``generation`` belongs to an earlier ``init`` (its arrays are gone)."""
+    if generation != _generation:
+        raise NotInitializedError(
+            f"this {what} was built before the last taichi_garment.init(); rebuild it"
+        )
+
+
+def ensure_init(arch: str | Arch = Arch.AUTO, **kwargs) -> Arch:
+    """Initialise only if nobody has yet; return the arch in use."""
+    if not is_initialized():
+        return init(arch, **kwargs)
+    return current_arch()

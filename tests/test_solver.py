@@ -1,0 +1,272 @@
+"""Physics of the cloth engine, asserted with tolerances."""
+
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from physics_helpers import grid_cloth, run
+
+import taichi_garment as tg
+from taichi_garment.colliders import Box, Collider, Plane, Transform
+from taichi_garment.solver import SimulationDiverged, Solver, SolverConfig
+
+G = 9.81
+
+
+def floor(friction=0.6):
+    return Collider(Plane(normal=(0, 0, 1), offset=0.0), friction=friction)
+
+
+def test_import_does_not_initialise_taichi():
+    code = "import taichi_garment as tg; assert not tg.is_initialized(); print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_unknown_arch_is_one_line_error():
+    with pytest.raises(ValueError, match="unknown arch 'tpu'"):
+        tg.init("tpu")
+
+
+def test_free_fall_matches_analytic(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(6, 0.2, origin=(0, 0, 2.0))
+    b.add_cloth(v, f)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 60)
+    drop = 2.0 - state.positions()[:, 2]
+    assert np.allclose(drop, G / 2, rtol=0.01)
+    assert np.allclose(state.velocities()[:, 2], -G, rtol=0.01)
+
+
+def test_cloth_comes_to_rest_on_box(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(16, 0.3, origin=(-0.15, -0.15, 0.35))
+    b.add_cloth(v, f, tg.ClothMaterial(thickness=0.004))
+    box = Box(half_extents=(0.25, 0.25, 0.15), transform=Transform(position=(0, 0, 0.15)))
+    b.add_collider(Collider(box, friction=0.8))
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 90)
+    x = state.positions()
+    assert x[:, 2].min() > 0.30 + 0.004 - 1e-3  # on top, at its thickness
+    assert np.abs(x[:, 2] - 0.304).max() < 0.01  # flat on the top face
+    assert solver.max_speeds(state, control).max() < 0.02  # at rest
+    run(solver, state, control, 30)
+    assert np.abs(state.positions() - x).max() < 2e-3  # and stays
+
+
+@pytest.mark.parametrize("mu, slides", [(1.0, False), (0.05, True)])
+def test_friction_on_tilted_plane(ti_cpu, mu, slides):
+    angle = np.radians(20.0)  # tan 20 deg = 0.36: held by mu 1.0, not by 0.05
+    normal = (np.sin(angle), 0.0, np.cos(angle))
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(10, 0.2, origin=(-0.1, -0.1, 0.0))
+    v[:, 2] = -np.tan(angle) * v[:, 0] + 0.005
+    b.add_cloth(v, f, tg.ClothMaterial(friction=mu, thickness=0.004))
+    b.add_collider(Collider(Plane(normal=normal, offset=0.0), friction=mu))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 60)
+    start = state.positions().mean(axis=0)
+    run(solver, state, control, 30)
+    moved = np.linalg.norm(state.positions().mean(axis=0) - start)
+    if slides:
+        # Kinetic friction: a = g (sin - mu cos) ~ 2.9 m/s^2, so well over 0.1 m in 0.5 s.
+        assert moved > 0.1
+    else:
+        assert moved < 2e-3
+
+
+def test_hanging_cloth_stretch_bound(ti_cpu):
+    n = 25
+    v, f = grid_cloth(n, 1.0, origin=(0, 0, 2.0), plane="xz")
+    b = tg.ModelBuilder()
+    b.add_cloth(v, f, tg.ClothMaterial(density=0.2))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    idx = np.arange(n * n).reshape(n, n)
+    for corner in (idx[0, 0], idx[-1, 0]):
+        control.grasp(control.add_gripper(), state, v[corner], radius=1e-3)
+    solver = Solver(model)
+    run(solver, state, control, 150)
+    x = state.positions().astype(np.float64)
+
+    def length(path):
+        return np.linalg.norm(np.diff(x[path], axis=0), axis=1).sum()
+
+    for side in (idx[:, 0], idx[:, -1], idx[0, :], idx[-1, :]):
+        assert length(side) <= 1.05 * 1.0
+    assert x[:, 2].min() < 2.0 - 0.95  # it really hangs
+    assert solver.max_speeds(state, control).max() < 0.5
+
+
+def test_energy_never_grows_without_input(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(12, 0.3, origin=(0, 0, 0.3))
+    v[:, 2] += 0.1 * v[:, 0]  # tilted so it hits the floor unevenly
+    b.add_cloth(v, f)
+    b.add_collider(floor())
+    model = b.finalize()
+    mass = model.data.masses
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    energies = []
+    for _ in range(90):
+        solver.step(state, state, control, 1 / 60)
+        x, vel = state.positions(), state.velocities()
+        energies.append(float((0.5 * mass * (vel**2).sum(1) + mass * G * x[:, 2]).sum()))
+    e = np.asarray(energies)
+    scale = mass.sum() * G * 0.3
+    assert np.all(np.diff(e) <= 1e-3 * scale)
+    assert e[-1] < e[0] - 0.5 * scale  # impact dissipates
+
+
+def test_stacked_sheets_stay_separated(ti_cpu):
+    b = tg.ModelBuilder()
+    v0, f0 = grid_cloth(18, 0.4, origin=(-0.2, -0.2, 0.05))
+    v1, f1 = grid_cloth(18, 0.4, origin=(-0.1, -0.15, 0.15))
+    v1[:, 2] += 0.1 * np.sin(6 * v1[:, 0])  # wavy, so it lands unevenly
+    b.add_cloth(v0, f0)
+    b.add_cloth(v1, f1)
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 90)
+    x = state.positions()
+    lower, upper = x[model.garment_slice(0)], x[model.garment_slice(1)]
+    # Where they overlap in x-y, every upper particle stays above the lower sheet.
+    inside = (np.abs(upper[:, 0]) < 0.18) & (np.abs(upper[:, 1]) < 0.18)
+    assert inside.sum() > 50
+    for p in upper[inside]:
+        near = np.linalg.norm(lower[:, :2] - p[:2], axis=1) < 0.03
+        assert p[2] > lower[near, 2].max()
+    gap = np.min(np.linalg.norm(upper[:, None] - lower[None], axis=2))
+    assert gap > 0.5 * model.data.contact_radius.min() * 2
+
+
+def test_gripper_lifts_and_releases(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(12, 0.3, origin=(-0.15, -0.15, 0.004))
+    b.add_cloth(v, f)
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 10)
+    gripper = control.add_gripper(speed=0.5)
+    held = control.grasp(gripper, state, (0.0, 0.0, 0.004), radius=0.03)
+    assert held.size > 0
+    control.move_to(gripper, (0.0, 0.0, 0.6))
+    run(solver, state, control, 90)
+    x = state.positions()
+    assert x[:, 2].min() > 0.05  # clear of the floor
+    assert np.allclose(x[held, 2], 0.6, atol=0.01)
+    control.release(gripper)
+    run(solver, state, control, 60)
+    assert state.positions()[:, 2].max() < 0.1  # fell back down
+
+
+def test_grasp_takes_particles_of_any_garment(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(8, 0.2, origin=(-0.1, -0.1, 0.004))
+    b.add_cloth(v, f)
+    b.add_cloth(v + (0, 0, 0.012), f)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    held = control.grasp(control.add_gripper(), state, (0.0, 0.0, 0.01), radius=0.03)
+    garments = set(model.data.particle_garment[held].tolist())
+    assert garments == {0, 1}
+
+
+def test_snapshot_restore_is_bit_identical(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(14, 0.3, origin=(-0.15, -0.15, 0.1))
+    b.add_cloth(v, f)
+    b.add_cloth(v + (0.05, 0.02, 0.05), f)
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 20)
+    gripper = control.add_gripper(speed=0.4)
+    control.grasp(gripper, state, state.positions()[100], radius=0.03)
+    control.move_to(gripper, (0.0, 0.0, 0.4))
+    snap = pickle.loads(pickle.dumps(solver.snapshot(state, control)))
+    run(solver, state, control, 25)
+    first = state.positions()
+    solver.restore(snap, state, control)
+    run(solver, state, control, 25)
+    assert np.array_equal(first, state.positions())
+    # Restoring into a second solver and state of the same model gives the same result.
+    other_state, other_control = model.state(), model.control()
+    other = Solver(model)
+    other.restore(snap, other_state, other_control)
+    run(other, other_state, other_control, 25)
+    assert np.array_equal(first, other_state.positions())
+
+
+def test_nan_raises_simulation_diverged(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(6, 0.2)
+    b.add_cloth(v, f, name="shirt")
+    b.add_cloth(v + (0, 0, 0.5), f, name="sock")
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    x = state.positions()
+    x[model.garment_slice(1)][3] = np.nan
+    x[model.garment_slice(1).start + 3] = np.nan
+    state.set_positions(x)
+    solver = Solver(model)
+    with pytest.raises(SimulationDiverged, match=r"step 1: garment 1 \(sock\)") as err:
+        solver.step(state, state, control, 1 / 60)
+    assert err.value.garment == 1
+
+
+def test_speed_limit_raises(ti_cpu):
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(6, 0.2)
+    b.add_cloth(v, f, name="towel")
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    state.set_velocities(np.tile([0.0, 0.0, -30.0], (model.num_particles, 1)))
+    solver = Solver(model, SolverConfig(max_speed=20.0))
+    with pytest.raises(SimulationDiverged, match="towel.*max_speed"):
+        solver.step(state, state, control, 1 / 60)
+
+
+def test_builder_rejects_bad_meshes():
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(4, 0.1)
+    with pytest.raises(ValueError, match="index out of range"):
+        b.add_cloth(v, f + 100)
+    with pytest.raises(ValueError, match="NaN"):
+        b.add_cloth(np.full_like(v, np.nan), f)
+    with pytest.raises(ValueError, match="density"):
+        tg.ClothMaterial(density=-1)
+    with pytest.raises(ValueError, match="no cloth"):
+        tg.ModelBuilder().build_data()
+
+
+def test_builder_springs_and_masses():
+    v, f = grid_cloth(5, 0.4)
+    b = tg.ModelBuilder()
+    b.add_cloth(v, f, tg.ClothMaterial(density=0.25))
+    data = b.build_data()
+    assert data.masses.sum() == pytest.approx(0.25 * 0.4 * 0.4)
+    kinds = np.bincount(data.spring_kind, minlength=3)
+    assert kinds[tg.SpringKind.STRETCH] == 4 * 5 * 2 + 16  # grid edges + diagonals
+    assert kinds[tg.SpringKind.SHEAR] > 0 and kinds[tg.SpringKind.BEND] > 0
+    # No two springs of one colour share a particle.
+    o = data.spring_color_offsets
+    for c in range(len(o) - 1):
+        p = data.spring_pairs[o[c] : o[c + 1]].ravel()
+        assert len(np.unique(p)) == len(p)
