@@ -22,40 +22,26 @@ IArr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
 
 
-@ti.kernel
-def predict_positions(
-    x: Vec3Arr,
-    v: Vec3Arr,
-    x_prev: Vec3Arr,
-    w: FArr,
-    inv_mass: FArr,
-    enabled: IArr,
-    attach: IArr,
-    attach_offset: Vec3Arr,
-    handles: Vec3Arr2,
-    alpha: ti.f32,
-    gravity: vec3,
-    h: ti.f32,
-    lam: FArr,
+@ti.func
+def _predict(
+    i, x: ti.template(), v: ti.template(), x_prev: ti.template(), w: ti.template(),
+    inv_mass: ti.template(), enabled: ti.template(), attach: ti.template(),
+    attach_offset: ti.template(), handles: ti.template(), alpha, gravity, h,
 ):
-    """Start a substep: explicit prediction x* = x + h v + h^2 g; kinematic particles
-    follow their gripper (interpolated by ``alpha`` in [0,1] across the frame)."""
-    for i in x:
-        x_prev[i] = x[i]
-        if enabled[i] == 0:
-            w[i] = 0.0
-            v[i] = vec3(0.0)
-        elif attach[i] >= 0:
-            k = attach[i]
-            target = handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha + attach_offset[i]
-            x[i] = target
-            w[i] = 0.0
-        else:
-            v[i] = v[i] + gravity * h
-            x[i] = x[i] + v[i] * h
-            w[i] = inv_mass[i]
-    for s in lam:
-        lam[s] = 0.0
+    """Explicit prediction x* = x + h v + h^2 g; a grasped particle follows its gripper
+    (handle interpolated by ``alpha`` in [0,1] across the frame) with infinite mass."""
+    x_prev[i] = x[i]
+    if enabled[i] == 0:
+        w[i] = 0.0
+        v[i] = vec3(0.0)
+    elif attach[i] >= 0:
+        k = attach[i]
+        x[i] = handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha + attach_offset[i]
+        w[i] = 0.0
+    else:
+        v[i] = v[i] + gravity * h
+        x[i] = x[i] + v[i] * h
+        w[i] = inv_mass[i]
 
 
 @ti.func
@@ -126,41 +112,6 @@ def _gather_contact(
 
 
 @ti.kernel
-def solve_constraints(
-    num_colors: ti.template(),
-    with_contact: ti.template(),
-    with_damping: ti.template(),
-    x: Vec3Arr,
-    x_prev: Vec3Arr,
-    w: FArr,
-    pairs: IVec2Arr,
-    params: Vec3Arr,
-    lam: FArr,
-    color_offsets: IArr,
-    radius: FArr,
-    friction: Vec2Arr,
-    nbr: IArr2,
-    nbr_count: IArr,
-    dx: Vec3Arr,
-    h: ti.f32,
-    relaxation: ti.f32,
-):
-    """One solver iteration: XPBD springs colour by colour (Gauss-Seidel across colours,
-    parallel within one), then cloth-cloth contact as an averaged Jacobi pass. Spring
-    damping is applied in the first iteration of each substep."""
-    inv_h2 = 1.0 / (h * h)
-    for c in ti.static(range(num_colors)):
-        for s in range(color_offsets[c], color_offsets[c + 1]):
-            _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, with_damping)
-    if ti.static(with_contact):
-        for i in x:
-            corr, count = _gather_contact(i, x, x_prev, w, radius, friction, nbr, nbr_count)
-            dx[i] = corr * (relaxation / ti.max(count, 1))
-        for i in x:
-            x[i] = x[i] + dx[i]
-
-
-@ti.kernel
 def measure_particles(
     x: Vec3Arr, v: Vec3Arr, garment: IArr, enabled: IArr, out: ti.types.ndarray(ndim=2)
 ):
@@ -224,6 +175,7 @@ def build_neighbors(
     bucket_start: IArr,
     bucket_cursor: IArr,
     bucket_items: IArr,
+    bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     nbr: IArr2,
     nbr_count: IArr,
     overflow: IArr,
@@ -253,6 +205,8 @@ def build_neighbors(
     for i in x:
         slot = ti.atomic_add(bucket_cursor[bucket_of[i]], 1)
         bucket_items[slot] = i
+        # A bucket-ordered copy of (position, radius): candidate scans read contiguous memory.
+        bucket_points[slot] = ti.math.vec4(x[i][0], x[i][1], x[i][2], radius[i])
     for i in x:
         count = 0
         if enabled[i] != 0:
@@ -263,10 +217,13 @@ def build_neighbors(
             for dz, dy, dx in ti.ndrange((-1, 2), (-1, 2), (-1, 2)):
                 b = _hash(ci + ti.Vector([dx, dy, dz]), mask)
                 for slot in range(bucket_start[b], bucket_start[b + 1]):
+                    q = bucket_points[slot]
+                    reach = ri + q[3]
+                    d = xi - ti.Vector([q[0], q[1], q[2]])
+                    if d.dot(d) >= (reach + margin) ** 2:
+                        continue
                     j = bucket_items[slot]
-                    reach = ri + radius[j]
-                    d = xi - x[j]
-                    if d.dot(d) >= (reach + margin) ** 2 or j == i or enabled[j] == 0:
+                    if j == i or enabled[j] == 0:
                         continue
                     if gi == garment[j]:
                         if (rest[i] - rest[j]).norm() < reach:
@@ -328,14 +285,57 @@ def displacement_spread(x: Vec3Arr, x_build: Vec3Arr, enabled: IArr, blocks: Vec
     return spread
 
 
+@ti.func
+def _collide(
+    i, x: ti.template(), x_prev: ti.template(), w: ti.template(), thickness: ti.template(),
+    friction: ti.template(), ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(),
+    grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(), num_colliders,
+):
+    """Keep particle i ``thickness`` m outside every SDF collider, with Coulomb friction:
+    this substep's tangential slip is cancelled while below mu_s times the penetration
+    (static), else reduced by mu_k times it (kinetic)."""
+    if w[i] > 0.0:
+        for c in range(num_colliders):
+            if _colliders.aabb_distance(c, x[i], coll_f) <= thickness[i]:
+                sd = _colliders.eval_collider(c, x[i], ops, prim_i, prim_f, grid, coll_i)
+                pen = thickness[i] - sd[0]
+                if pen > 0.0:
+                    n = ti.Vector([sd[1], sd[2], sd[3]])
+                    xi = x[i] + pen * n
+                    rel = xi - x_prev[i]
+                    rel_t = rel - rel.dot(n) * n
+                    slip = rel_t.norm()
+                    mu_s = ti.sqrt(coll_f[c, 0] * friction[i][0])
+                    scale = 1.0
+                    if slip >= mu_s * pen:
+                        scale = ti.min(1.0, ti.sqrt(coll_f[c, 1] * friction[i][1]) * pen / slip)
+                    x[i] = xi - scale * rel_t
+
+
 @ti.kernel
-def collide_and_update_velocity(
+def substep(
+    num_colors: ti.template(),
+    iterations: ti.template(),
+    with_contact: ti.template(),
     x: Vec3Arr,
     v: Vec3Arr,
     x_prev: Vec3Arr,
     w: FArr,
-    thickness: FArr,
+    dx: Vec3Arr,
+    lam: FArr,
+    inv_mass: FArr,
+    enabled: IArr,
+    attach: IArr,
+    attach_offset: Vec3Arr,
+    handles: Vec3Arr2,
+    pairs: IVec2Arr,
+    params: Vec3Arr,
+    color_offsets: IArr,
+    radius: FArr,
     friction: Vec2Arr,
+    nbr: IArr2,
+    nbr_count: IArr,
+    thickness: FArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -343,28 +343,36 @@ def collide_and_update_velocity(
     coll_i: ti.types.ndarray(),
     coll_f: ti.types.ndarray(),
     num_colliders: ti.i32,
-    inv_h: ti.f32,
+    alpha: ti.f32,
+    gravity: vec3,
+    h: ti.f32,
+    relaxation: ti.f32,
 ):
-    """Keep particles ``thickness`` m outside every SDF collider with Coulomb friction
-    (static: the tangential slip of this substep is cancelled while it is below mu_s times
-    the penetration; kinetic: reduced by mu_k times it), then v = (x - x_prev) / h."""
+    """One XPBD substep of h seconds, fused into one launch:
+
+    1. predict positions under gravity (grasped particles follow their gripper);
+    2. ``iterations`` times: project springs colour by colour (Gauss-Seidel across
+       colours, parallel within one; damping in the first pass), then cloth-cloth
+       contact as an averaged Jacobi pass over the neighbour lists;
+    3. push particles out of the colliders with friction; v = (x - x_prev) / h.
+    """
     for i in x:
-        if w[i] > 0.0:
-            for c in range(num_colliders):
-                if _colliders.aabb_distance(c, x[i], coll_f) > thickness[i]:
-                    continue
-                sd = _colliders.eval_collider(c, x[i], ops, prim_i, prim_f, grid, coll_i)
-                pen = thickness[i] - sd[0]
-                if pen > 0.0:
-                    n = ti.Vector([sd[1], sd[2], sd[3]])
-                    x[i] = x[i] + pen * n
-                    rel = x[i] - x_prev[i]
-                    rel_t = rel - rel.dot(n) * n
-                    slip = rel_t.norm()
-                    mu_s = ti.sqrt(coll_f[c, 0] * friction[i][0])
-                    mu_k = ti.sqrt(coll_f[c, 1] * friction[i][1])
-                    if slip < mu_s * pen:
-                        x[i] = x[i] - rel_t
-                    else:
-                        x[i] = x[i] - (rel_t * ti.min(1.0, mu_k * pen / slip))
-        v[i] = (x[i] - x_prev[i]) * inv_h
+        _predict(i, x, v, x_prev, w, inv_mass, enabled, attach, attach_offset, handles,
+                 alpha, gravity, h)
+    for s in lam:
+        lam[s] = 0.0
+    inv_h2 = 1.0 / (h * h)
+    for it in ti.static(range(iterations)):
+        for c in ti.static(range(num_colors)):
+            for s in range(color_offsets[c], color_offsets[c + 1]):
+                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+        if ti.static(with_contact):
+            for i in x:
+                corr, count = _gather_contact(i, x, x_prev, w, radius, friction, nbr, nbr_count)
+                dx[i] = corr * (relaxation / ti.max(count, 1))
+            for i in x:
+                x[i] = x[i] + dx[i]
+    for i in x:
+        _collide(i, x, x_prev, w, thickness, friction, ops, prim_i, prim_f, grid, coll_i,
+                 coll_f, num_colliders)
+        v[i] = (x[i] - x_prev[i]) / h

@@ -179,6 +179,7 @@ class Control:
         self.attach_offset = np.zeros((n, 3), dtype=np.float32)
         self.garment_enabled = np.ones(model.num_garments, dtype=bool)
         self.grippers: list[Gripper] = []
+        self.enabled_version = 0
         self.attach_d = ti.ndarray(ti.i32, shape=n)
         self.attach_offset_d = ti.ndarray(ti.math.vec3, shape=n)
         self.enabled_d = ti.ndarray(ti.i32, shape=n)
@@ -189,6 +190,7 @@ class Control:
     def set_garment_enabled(self, garment: int, enabled: bool) -> None:
         """Freeze a garment out of the simulation (no motion, no contact) or bring it back."""
         self.garment_enabled[garment] = bool(enabled)
+        self.enabled_version += 1
         self._dirty = True
 
     # Grippers ---------------------------------------------------------------------------
@@ -287,5 +289,6 @@ class Control:
         self.attach[:] = snap["attach"]
         self.attach_offset[:] = snap["attach_offset"]
         self.garment_enabled[:] = snap["garment_enabled"]
+        self.enabled_version += 1
         self.grippers = copy.deepcopy(snap["grippers"])
         self._dirty = True

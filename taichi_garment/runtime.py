@@ -76,6 +76,8 @@ def init(
         log_level=getattr(ti, log_level.upper(), ti.WARN),
         default_fp=ti.f32,
         default_ip=ti.i32,
+        # The solver unrolls its colour loop (one parallel pass per colour) on purpose.
+        unrolling_limit=0,
     )
     if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
         num_threads = int(os.environ["TAICHI_GARMENT_THREADS"])

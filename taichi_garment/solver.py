@@ -96,6 +96,7 @@ class Solver:
         self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 1)
         self._bucket_cursor = ti.ndarray(ti.i32, shape=buckets)
         self._bucket_items = ti.ndarray(ti.i32, shape=n)
+        self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, kernels.NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         self._overflow = ti.ndarray(ti.i32, shape=1)
@@ -105,6 +106,7 @@ class Solver:
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
         self._cell = 2.0 * model.max_contact_radius + self.config.contact_margin
         self.neighbor_builds = 0
+        self._built_for = None
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
 
@@ -124,28 +126,27 @@ class Solver:
         h = dt / cfg.substeps
         gravity = ti.math.vec3(*model.gravity)
         colliders = model.colliders
+        # Lists stay valid while no two particles can have closed in by more than the margin;
+        # a restore, another state or a change of enabled garments invalidates them. Valid
+        # lists hold every contact, sorted, so a replay from a snapshot sums the same terms
+        # in the same order and is bit-identical however the lists were built.
+        key = (id(state_out), id(control), control.enabled_version)
         for sub in range(cfg.substeps):
             if cfg.cloth_contact and (
-                sub == 0
+                self._built_for != key
                 or kernels.displacement_spread(x, self._x_build, control.enabled_d, self._spread)
                 > cfg.contact_margin
             ):
                 self._build_neighbors(x, control)
-            kernels.predict_positions(
-                x, v, self._x_prev, self._w, model.inv_mass_d, control.enabled_d,
+                self._built_for = key
+            kernels.substep(
+                self._num_colors, cfg.iterations, cfg.cloth_contact, x, v, self._x_prev,
+                self._w, self._dx, self._lam, model.inv_mass_d, control.enabled_d,
                 control.attach_d, control.attach_offset_d, control.handle_d,
-                (sub + 1) / cfg.substeps, gravity, h, self._lam,
-            )  # fmt: skip
-            for it in range(cfg.iterations):
-                kernels.solve_constraints(
-                    self._num_colors, cfg.cloth_contact, it == 0, x, self._x_prev, self._w,
-                    model.spring_pairs_d, model.spring_params_d, self._lam,
-                    model.color_offsets_d, model.radius_d, model.friction_d, self._nbr,
-                    self._nbr_count, self._dx, h, cfg.contact_relaxation,
-                )  # fmt: skip
-            kernels.collide_and_update_velocity(
-                x, v, self._x_prev, self._w, model.thickness_d, model.friction_d,
-                *colliders.args, colliders.num_colliders, 1.0 / h,
+                model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
+                model.radius_d, model.friction_d, self._nbr, self._nbr_count,
+                model.thickness_d, *colliders.args, colliders.num_colliders,
+                (sub + 1) / cfg.substeps, gravity, h, cfg.contact_relaxation,
             )  # fmt: skip
         self.step_count += 1
         if cfg.check_divergence:
@@ -156,8 +157,8 @@ class Solver:
         kernels.build_neighbors(
             x, m.rest_d, m.radius_d, m.garment_d, control.enabled_d, m.excl_offsets_d,
             m.excl_indices_d, self._bucket_of, self._bucket_start, self._bucket_cursor,
-            self._bucket_items, self._nbr, self._nbr_count, self._overflow, 1.0 / self._cell,
-            self.config.contact_margin,
+            self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
+            self._overflow, 1.0 / self._cell, self.config.contact_margin,
         )  # fmt: skip
         self._x_build.copy_from(x)
         self.neighbor_builds += 1
@@ -199,6 +200,7 @@ class Solver:
         state.set_velocities(snap.velocities)
         control.restore(snap.control)
         self.step_count = snap.step_count
+        self._built_for = None
 
 
 __all__ = ["MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig"]
