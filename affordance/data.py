@@ -1,0 +1,714 @@
+"""On-disk dataset of executed retrievals and adaptations, and its torch Dataset.
+
+Layout: a directory (one per writer; a root whose subdirectories are such directories is
+read as their union, which is how parallel collectors share a dataset)::
+
+    DIR/manifest.json
+    DIR/shard-00000.npz
+    DIR/shard-00001.npz ...
+
+``manifest.json`` is the source of truth: a shard file not listed there (left by a crash
+between writing the shard and the manifest) is ignored and later overwritten::
+
+    {"format": "taichi-garment-affordance-data", "version": 1,
+     "sample_kind": "retrieval" | "adaptation", "num_points": N, "num_samples": int,
+     "shards": [{"file": "shard-00000.npz", "num_samples": int,
+                 "scenes": {scene: count}, "labels": {"0": n, "1": n, "255": n},
+                 "piles": [[scene, pile_seed], ...]}, ...],
+     "meta": {free-form collector info}, "updated": ISO-8601 UTC}
+
+Each shard is an uncompressed ``.npz`` (``np.load(allow_pickle=False)`` reads it) of ``M``
+samples stacked on the first axis, all with the same point count ``N`` (4096 in the paper):
+
+============== ============ ==================================================================
+key            dtype, shape meaning
+============== ============ ==================================================================
+points         f4 (M, N, 3) observed cloud, world frame, metres (fixture points removed)
+garment_ids    i2 (M, N)    garment of each point (index into ``categories``; -1 unknown)
+categories     U  (M, G)    category name of garment g; "" past the pile's last garment
+label          u1 (M,)      1 success, 0 failure; 255 = not labelled yet (adaptation only)
+scene          U  (M,)      scene name ("washer", "sofa", "basket", ...)
+pile_seed      i8 (M,)      seed of the pile; (scene, pile_seed) identifies a pile
+reason         U  (M,)      why it failed ("floor", "dragged", ...); "" on success
+============== ============ ==================================================================
+
+Retrieval samples (``sample_kind == "retrieval"``) add ``action_point`` f4 (M, 3), the grasp
+point, and ``action_index`` i4 (M,), the index of the cloud point nearest to it.
+
+Adaptation samples (pick-and-place, ``"adaptation"``; the data of both the pick and the place
+module) add ``pick_point``/``place_point`` f4 (M, 3), ``pick_index``/``place_index`` i4 (M,)
+(nearest cloud points) and ``points_after`` f4 (M, N, 3), the cloud after the action. Their
+label is the margin rule on the retrieval affordance before/after, which needs a trained
+retrieval model, so a collector usually writes ``label = 255`` and ``p_high_before`` /
+``p_high_after`` f4 (M,) as NaN; the trainer labels them with a retrieval checkpoint.
+
+Writers: :class:`ShardWriter` (atomic shards and manifest, resumable). Reader:
+:class:`ShardDataset` (split by pile, so the same pile never lands in train and val).
+CLI: ``python -m affordance.dataset stats DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import datetime
+import enum
+import json
+import os
+import pathlib
+import re
+import sys
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .modules import ModuleKind
+
+__all__ = [
+    "DATA_FORMAT",
+    "UNLABELLED",
+    "DataError",
+    "SampleKind",
+    "Split",
+    "RetrievalSample",
+    "AdaptationSample",
+    "ShardWriter",
+    "ShardDataset",
+    "read_manifest",
+    "dataset_stats",
+    "pile_in_val",
+    "main",
+]
+
+DATA_FORMAT = "taichi-garment-affordance-data"
+DATA_VERSION = 1
+MANIFEST = "manifest.json"
+UNLABELLED = 255
+_SHARD_RE = re.compile(r"^shard-(\d{5,})\.npz$")
+
+
+class DataError(ValueError):
+    """Unusable dataset input (missing directory, bad manifest or shard, wrong kind)."""
+
+
+class SampleKind(enum.Enum):
+    RETRIEVAL = "retrieval"
+    ADAPTATION = "adaptation"
+
+    @classmethod
+    def for_module(cls, kind: ModuleKind) -> SampleKind:
+        # The pick and the place module learn from the same pick-and-place outcomes.
+        return cls.RETRIEVAL if kind is ModuleKind.RETRIEVAL else cls.ADAPTATION
+
+
+class Split(enum.Enum):
+    TRAIN = "train"
+    VAL = "val"
+    ALL = "all"
+
+
+_COMMON = ("points", "garment_ids", "categories", "label", "scene", "pile_seed", "reason")
+_FIELDS = {
+    SampleKind.RETRIEVAL: _COMMON + ("action_point", "action_index"),
+    SampleKind.ADAPTATION: _COMMON
+    + ("pick_point", "pick_index", "place_point", "place_index", "points_after",
+       "p_high_before", "p_high_after"),
+}
+
+
+# --------------------------------------------------------------------------- samples
+
+
+def nearest_index(points: np.ndarray, p: np.ndarray) -> int:
+    return int(np.argmin(np.square(points - p[None, :]).sum(1)))
+
+
+def _cloud(name: str, a: Any) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
+        raise ValueError(f"{name} must be (N, 3), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} has non-finite values")
+    return a
+
+
+def _point(name: str, a: Any) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float32).reshape(-1)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise ValueError(f"{name} must be 3 finite numbers, got {a}")
+    return a
+
+
+def _index(name: str, i: int | None, points: np.ndarray, p: np.ndarray) -> int:
+    if i is None:
+        return nearest_index(points, p)
+    i = int(i)
+    if not 0 <= i < len(points):
+        raise ValueError(f"{name} {i} out of range [0, {len(points)})")
+    return i
+
+
+def _common(s: Any) -> None:
+    pts = _cloud("points", s.points)
+    object.__setattr__(s, "points", pts)
+    gid = np.asarray(s.garment_ids)
+    if gid.shape != (len(pts),):
+        raise ValueError(f"garment_ids must be ({len(pts)},), got {gid.shape}")
+    object.__setattr__(s, "garment_ids", gid.astype(np.int16))
+    cats = tuple(str(c) for c in ([s.categories] if isinstance(s.categories, str)
+                                  else s.categories))
+    if len(gid) and gid.max() >= len(cats):
+        raise ValueError(f"garment id {int(gid.max())} has no entry in categories {cats}")
+    object.__setattr__(s, "categories", cats)
+    object.__setattr__(s, "scene", str(s.scene))
+    object.__setattr__(s, "pile_seed", int(s.pile_seed))
+    object.__setattr__(s, "reason", str(s.reason))
+    if not s.scene:
+        raise ValueError("scene must be a non-empty name")
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrievalSample:
+    """One executed retrieval: grasp at ``action_point`` of the cloud ``points``."""
+
+    points: np.ndarray
+    garment_ids: np.ndarray
+    categories: Sequence[str]
+    action_point: np.ndarray
+    label: int
+    scene: str
+    pile_seed: int
+    reason: str = ""
+    action_index: int | None = None  # None: the cloud point nearest to action_point
+
+    kind = SampleKind.RETRIEVAL
+
+    def __post_init__(self) -> None:
+        _common(self)
+        object.__setattr__(self, "action_point", _point("action_point", self.action_point))
+        object.__setattr__(self, "action_index",
+                           _index("action_index", self.action_index, self.points,
+                                  self.action_point))
+        if int(self.label) not in (0, 1):
+            raise ValueError(f"retrieval label must be 0 or 1, got {self.label}")
+        object.__setattr__(self, "label", int(self.label))
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationSample:
+    """One executed pick-and-place: ``points`` before, ``points_after`` after."""
+
+    points: np.ndarray
+    garment_ids: np.ndarray
+    categories: Sequence[str]
+    pick_point: np.ndarray
+    place_point: np.ndarray
+    points_after: np.ndarray
+    scene: str
+    pile_seed: int
+    reason: str = ""
+    label: int = UNLABELLED
+    p_high_before: float = float("nan")
+    p_high_after: float = float("nan")
+    pick_index: int | None = None
+    place_index: int | None = None
+
+    kind = SampleKind.ADAPTATION
+
+    def __post_init__(self) -> None:
+        _common(self)
+        after = _cloud("points_after", self.points_after)
+        if after.shape != self.points.shape:
+            raise ValueError(f"points_after {after.shape} must match points {self.points.shape}")
+        object.__setattr__(self, "points_after", after)
+        for name in ("pick", "place"):
+            p = _point(f"{name}_point", getattr(self, f"{name}_point"))
+            object.__setattr__(self, f"{name}_point", p)
+            object.__setattr__(self, f"{name}_index",
+                               _index(f"{name}_index", getattr(self, f"{name}_index"),
+                                      self.points, p))
+        if int(self.label) not in (0, 1, UNLABELLED):
+            raise ValueError(f"adaptation label must be 0, 1 or {UNLABELLED}, got {self.label}")
+        object.__setattr__(self, "label", int(self.label))
+
+
+Sample = RetrievalSample | AdaptationSample
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _atomic_write_bytes(path: pathlib.Path, write) -> None:
+    """``write(f)`` into a temp file beside ``path``, fsync, then rename over ``path``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_manifest(root: os.PathLike | str) -> dict:
+    """The manifest of one dataset directory, validated; :class:`DataError` otherwise."""
+    root = pathlib.Path(root)
+    if not root.is_dir():
+        raise DataError(f"{root}: no such dataset directory")
+    path = root / MANIFEST
+    if not path.is_file():
+        raise DataError(f"{root}: no {MANIFEST} (not a dataset directory)")
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: unreadable manifest ({e})") from None
+    if not isinstance(m, dict) or m.get("format") != DATA_FORMAT:
+        raise DataError(f"{path}: not a {DATA_FORMAT} manifest")
+    if m.get("version") != DATA_VERSION:
+        raise DataError(f"{path}: format version {m.get('version')}, this code reads "
+                        f"{DATA_VERSION}")
+    try:
+        SampleKind(m["sample_kind"])
+        int(m["num_points"])
+        shards = m["shards"]
+        total = sum(int(s["num_samples"]) for s in shards)
+        [str(s["file"]) for s in shards]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from None
+    if total != m.get("num_samples"):
+        raise DataError(f"{path}: num_samples {m.get('num_samples')} != sum over shards {total}")
+    return m
+
+
+def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    if not root.is_dir():
+        raise DataError(f"{root}: no such dataset directory")
+    if (root / MANIFEST).is_file():
+        return [root]
+    subs = sorted(p for p in root.iterdir() if (p / MANIFEST).is_file())
+    if not subs:
+        raise DataError(f"{root}: no {MANIFEST} here or in its subdirectories")
+    return subs
+
+
+class ShardWriter:
+    """Append samples to a dataset directory, ``shard_size`` per shard.
+
+    Crash-safe and resumable: a shard is written to a temp file and renamed, then the manifest
+    is rewritten the same way, so the manifest only ever lists complete shards. Reopening a
+    directory continues after its last listed shard; :meth:`completed_piles` tells a collector
+    which piles it need not redo. Samples still buffered at a crash are lost (at most
+    ``shard_size - 1``): collect them again. One writer per directory (parallel collectors:
+    one subdirectory each; :class:`ShardDataset` reads a root of those).
+    """
+
+    def __init__(
+        self,
+        root: os.PathLike | str,
+        sample_kind: SampleKind | str,
+        *,
+        shard_size: int = 256,
+        num_points: int | None = None,
+        meta: Mapping[str, Any] | None = None,
+    ) -> None:
+        if shard_size <= 0:
+            raise ValueError(f"shard_size must be > 0, got {shard_size}")
+        self.root = pathlib.Path(root)
+        self.sample_kind = SampleKind(sample_kind)
+        self.shard_size = shard_size
+        self._buffer: list[Sample] = []
+        if (self.root / MANIFEST).is_file():
+            m = read_manifest(self.root)
+            if m["sample_kind"] != self.sample_kind.value:
+                raise DataError(f"{self.root}: holds {m['sample_kind']} samples, "
+                                f"not {self.sample_kind.value}")
+            if num_points is not None and int(m["num_points"]) not in (0, num_points):
+                raise DataError(f"{self.root}: clouds of {m['num_points']} points, "
+                                f"not {num_points}")
+            if num_points is not None:
+                m["num_points"] = int(num_points)
+            if meta:
+                m["meta"] = {**m.get("meta", {}), **dict(meta)}
+            self._manifest = m
+        else:
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._manifest = {
+                "format": DATA_FORMAT,
+                "version": DATA_VERSION,
+                "sample_kind": self.sample_kind.value,
+                "num_points": int(num_points or 0),
+                "num_samples": 0,
+                "shards": [],
+                "meta": dict(meta or {}),
+                "updated": _now(),
+            }
+            self._write_manifest()
+        for stale in self.root.glob(".*.tmp"):  # a crash mid-write leaves these
+            stale.unlink(missing_ok=True)
+        used = [int(_SHARD_RE.match(s["file"]).group(1)) for s in self._manifest["shards"]
+                if _SHARD_RE.match(s["file"])]
+        self._next = max(used, default=-1) + 1
+
+    @property
+    def num_samples(self) -> int:
+        """Samples safely on disk (listed in the manifest)."""
+        return int(self._manifest["num_samples"])
+
+    @property
+    def num_buffered(self) -> int:
+        return len(self._buffer)
+
+    @property
+    def num_points(self) -> int:
+        return int(self._manifest["num_points"])
+
+    def completed_piles(self) -> set[tuple[str, int]]:
+        """``(scene, pile_seed)`` of every pile with at least one sample on disk."""
+        return {(str(s), int(p)) for sh in self._manifest["shards"] for s, p in sh["piles"]}
+
+    def add(self, sample: Sample) -> None:
+        if sample.kind is not self.sample_kind:
+            raise ValueError(f"a {sample.kind.value} sample in a {self.sample_kind.value} "
+                             "dataset")
+        n = len(sample.points)
+        if self.num_points == 0:
+            self._manifest["num_points"] = n
+        elif n != self.num_points:
+            raise ValueError(f"cloud of {n} points in a dataset of {self.num_points}-point clouds")
+        self._buffer.append(sample)
+        if len(self._buffer) >= self.shard_size:
+            self.flush()
+
+    def extend(self, samples: Iterable[Sample]) -> None:
+        for s in samples:
+            self.add(s)
+
+    def flush(self) -> pathlib.Path | None:
+        """Write the buffered samples as one shard (none buffered: no-op)."""
+        if not self._buffer:
+            return None
+        arrays = _stack(self._buffer, self.sample_kind)
+        name = f"shard-{self._next:05d}.npz"
+        _atomic_write_bytes(self.root / name, lambda f: np.savez(f, **arrays))
+        labels = collections.Counter(int(v) for v in arrays["label"])
+        scenes = collections.Counter(str(v) for v in arrays["scene"])
+        piles = sorted({(str(s), int(p)) for s, p in zip(arrays["scene"], arrays["pile_seed"])})
+        self._manifest["shards"].append({
+            "file": name,
+            "num_samples": len(self._buffer),
+            "scenes": dict(sorted(scenes.items())),
+            "labels": {str(k): v for k, v in sorted(labels.items())},
+            "piles": [list(p) for p in piles],
+        })
+        self._manifest["num_samples"] += len(self._buffer)
+        self._write_manifest()
+        self._buffer.clear()
+        self._next += 1
+        return self.root / name
+
+    def close(self) -> None:
+        self.flush()
+
+    def __enter__(self) -> ShardWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        # Flushing on an exception too: the buffered samples are complete and valid.
+        self.close()
+
+    def _write_manifest(self) -> None:
+        self._manifest["updated"] = _now()
+        text = json.dumps(self._manifest, indent=1).encode()
+        _atomic_write_bytes(self.root / MANIFEST, lambda f: f.write(text))
+
+
+def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]:
+    g = max(1, max(len(s.categories) for s in samples))
+    out: dict[str, np.ndarray] = {
+        "points": np.stack([s.points for s in samples]).astype(np.float32),
+        "garment_ids": np.stack([s.garment_ids for s in samples]).astype(np.int16),
+        "categories": np.array([list(s.categories) + [""] * (g - len(s.categories))
+                                for s in samples], dtype=str),
+        "label": np.array([s.label for s in samples], dtype=np.uint8),
+        "scene": np.array([s.scene for s in samples], dtype=str),
+        "pile_seed": np.array([s.pile_seed for s in samples], dtype=np.int64),
+        "reason": np.array([s.reason for s in samples], dtype=str),
+    }
+    if kind is SampleKind.RETRIEVAL:
+        out["action_point"] = np.stack([s.action_point for s in samples]).astype(np.float32)
+        out["action_index"] = np.array([s.action_index for s in samples], dtype=np.int32)
+    else:
+        for name in ("pick", "place"):
+            out[f"{name}_point"] = np.stack([getattr(s, f"{name}_point") for s in samples])
+            out[f"{name}_index"] = np.array([getattr(s, f"{name}_index") for s in samples],
+                                            dtype=np.int32)
+        out["points_after"] = np.stack([s.points_after for s in samples]).astype(np.float32)
+        for name in ("p_high_before", "p_high_after"):
+            out[name] = np.array([getattr(s, name) for s in samples], dtype=np.float32)
+    return out
+
+
+def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise DataError(f"{path}: shard listed in the manifest is missing")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise DataError(f"{path}: shard lacks {missing}")
+            out = {k: z[k] for k in keys}
+    except DataError:
+        raise
+    except Exception as e:  # zipfile / numpy raise many types for a damaged file
+        raise DataError(f"{path}: unreadable shard ({type(e).__name__}: {e})") from None
+    bad = [k for k, v in out.items() if len(v) != expect]
+    if bad:
+        raise DataError(f"{path}: {bad} hold a different sample count than the manifest's "
+                        f"{expect}")
+    return out
+
+
+def _pad_cols(arrays: list[np.ndarray]) -> np.ndarray:
+    g = max(a.shape[1] for a in arrays)
+    return np.concatenate([np.pad(a, ((0, 0), (0, g - a.shape[1])), constant_values="")
+                           for a in arrays])
+
+
+def _load_dirs(dirs: Sequence[pathlib.Path], keys: Sequence[str],
+               kind: SampleKind | None) -> tuple[dict[str, np.ndarray], SampleKind, int]:
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    kinds, npts = set(), set()
+    for d in dirs:
+        m = read_manifest(d)
+        k = SampleKind(m["sample_kind"])
+        if kind is not None and k is not kind:
+            raise DataError(f"{d}: holds {k.value} samples, {kind.value} samples needed")
+        kinds.add(k)
+        npts.add(int(m["num_points"]))
+        for sh in m["shards"]:
+            arr = _load_shard(d / sh["file"], keys, int(sh["num_samples"]))
+            for key in keys:
+                parts[key].append(arr[key])
+    if len(kinds) > 1 or len(npts - {0}) > 1:
+        raise DataError(f"{dirs[0].parent}: subdatasets mix sample kinds or cloud sizes")
+    out = {}
+    for key, arrs in parts.items():
+        if not arrs:
+            out[key] = np.zeros((0,), dtype=np.float32)
+        elif key == "categories":
+            out[key] = _pad_cols(arrs)
+        else:
+            out[key] = np.concatenate(arrs)
+    return out, kinds.pop(), max(npts)
+
+
+# --------------------------------------------------------------------------- split
+
+
+def _pile_u(scene: str, pile_seed: int, seed: int) -> float:
+    s = int(pile_seed) % (1 << 64)
+    words = [int(seed) % (1 << 32), zlib.crc32(scene.encode()), s & 0xFFFFFFFF, s >> 32]
+    return float(np.random.default_rng(words).random())
+
+
+def pile_in_val(scene: str, pile_seed: int, val_fraction: float, seed: int = 0) -> bool:
+    """Whether pile ``(scene, pile_seed)`` is held out: a draw seeded by the pile itself, so
+    a pile's split never changes when the dataset grows."""
+    return _pile_u(scene, pile_seed, seed) < val_fraction
+
+
+def _val_mask(scene: np.ndarray, pile_seed: np.ndarray, val_fraction: float,
+              seed: int) -> np.ndarray:
+    piles = sorted({(str(s), int(p)) for s, p in zip(scene, pile_seed)})
+    u = {p: _pile_u(*p, seed) for p in piles}
+    val = {p for p in piles if u[p] < val_fraction}
+    # Small datasets can draw no held-out pile at all (or only held-out ones); force one
+    # each way so that there is something to validate and to train on.
+    if val_fraction > 0 and len(piles) >= 2:
+        if not val:
+            val = {min(piles, key=u.get)}
+        if len(val) == len(piles):
+            val.discard(max(piles, key=u.get))
+    return np.array([(str(s), int(p)) in val for s, p in zip(scene, pile_seed)], dtype=bool)
+
+
+# --------------------------------------------------------------------------- dataset
+
+
+class ShardDataset(Dataset):
+    """The samples of a dataset directory that module ``kind`` learns from.
+
+    Items are dicts of tensors: ``points`` (N, 3) float32, ``label`` () float32, ``index`` ()
+    int64 (the supervised point: ``action_index`` for retrieval, ``pick_index`` for pick,
+    ``place_index`` for place) and, for place, ``pick_index`` () int64 (the condition).
+
+    The split is by pile: ``val`` holds the piles drawn by :func:`pile_in_val` (at least one
+    when there are two or more piles). ``scene`` keeps one scene only. Unlabelled adaptation
+    samples (label 255) raise :class:`DataError` unless ``require_labels=False``; label them
+    with :meth:`set_labels`. Everything is loaded into memory up front (float32 clouds:
+    48 KiB per 4096-point sample, twice that for adaptation samples).
+    """
+
+    def __init__(
+        self,
+        root: os.PathLike | str,
+        kind: ModuleKind | str,
+        split: Split | str = Split.TRAIN,
+        val_fraction: float = 0.1,
+        seed: int = 0,
+        *,
+        scene: str | None = None,
+        require_labels: bool = True,
+    ) -> None:
+        self.root = pathlib.Path(root)
+        self.kind = ModuleKind.parse(kind)
+        self.split = Split(split)
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+        self.sample_kind = SampleKind.for_module(self.kind)
+        keys = _FIELDS[self.sample_kind]
+        arrays, _, self.num_points = _load_dirs(_dataset_dirs(self.root), keys,
+                                                self.sample_kind)
+        n = len(arrays["label"])
+        keep = np.ones(n, dtype=bool)
+        if scene is not None:
+            keep &= arrays["scene"] == scene
+            if not keep.any():
+                found = sorted(set(arrays["scene"].tolist()))
+                raise DataError(f"{self.root}: no samples of scene {scene!r}; scenes: {found}")
+        if self.split is not Split.ALL:
+            val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction,
+                            seed)
+            sub = val if self.split is Split.VAL else ~val
+            idx = np.flatnonzero(keep)[sub]
+        else:
+            idx = np.flatnonzero(keep)
+        self.arrays = {k: v[idx] for k, v in arrays.items()}
+        if require_labels and self.num_unlabelled:
+            raise DataError(f"{self.root}: {self.num_unlabelled} adaptation samples are "
+                            "unlabelled; label them with a retrieval checkpoint first")
+        self._target = {ModuleKind.RETRIEVAL: "action_index", ModuleKind.PICK: "pick_index",
+                        ModuleKind.PLACE: "place_index"}[self.kind]
+
+    def __len__(self) -> int:
+        return len(self.arrays["label"])
+
+    @property
+    def num_unlabelled(self) -> int:
+        return int((self.arrays["label"] == UNLABELLED).sum())
+
+    def set_labels(self, labels: np.ndarray, p_high_before: np.ndarray | None = None,
+                   p_high_after: np.ndarray | None = None) -> None:
+        """Replace the (in-memory) labels, e.g. with the margin rule's."""
+        labels = np.asarray(labels, dtype=np.uint8)
+        if labels.shape != (len(self),) or not np.isin(labels, (0, 1)).all():
+            raise ValueError(f"labels must be ({len(self)},) of 0/1")
+        self.arrays["label"] = labels
+        if p_high_before is not None:
+            self.arrays["p_high_before"] = np.asarray(p_high_before, dtype=np.float32)
+        if p_high_after is not None:
+            self.arrays["p_high_after"] = np.asarray(p_high_after, dtype=np.float32)
+
+    def summary(self) -> dict[str, Any]:
+        """Plain-data description (stored in checkpoints)."""
+        lab = collections.Counter(int(v) for v in self.arrays["label"])
+        return {
+            "root": str(self.root),
+            "kind": self.kind.value,
+            "split": self.split.value,
+            "num_samples": len(self),
+            "num_points": self.num_points,
+            "num_piles": len({(s, int(p)) for s, p in zip(self.arrays["scene"],
+                                                          self.arrays["pile_seed"])}),
+            "scenes": dict(collections.Counter(self.arrays["scene"].tolist())),
+            "labels": {str(k): v for k, v in sorted(lab.items())},
+        }
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        a = self.arrays
+        item = {
+            "points": torch.from_numpy(a["points"][i]),
+            "label": torch.tensor(float(a["label"][i])),
+            "index": torch.tensor(int(a[self._target][i])),
+        }
+        if self.kind is ModuleKind.PLACE:
+            item["pick_index"] = torch.tensor(int(a["pick_index"][i]))
+        return item
+
+
+# --------------------------------------------------------------------------- stats CLI
+
+
+def dataset_stats(root: os.PathLike | str) -> dict[str, Any]:
+    """Counts per scene, label balance, failure reasons and category mix (no clouds read)."""
+    dirs = _dataset_dirs(pathlib.Path(root))
+    keys = ("label", "scene", "pile_seed", "reason", "categories")
+    a, kind, npts = _load_dirs(dirs, keys, None)
+    per_scene: dict[str, dict[str, Any]] = {}
+    for scene in sorted(set(a["scene"].tolist())):
+        m = a["scene"] == scene
+        lab = a["label"][m]
+        cats = collections.Counter(c for row in a["categories"][m] for c in row if c)
+        per_scene[scene] = {
+            "samples": int(m.sum()),
+            "piles": len(set(a["pile_seed"][m].tolist())),
+            "success": int((lab == 1).sum()),
+            "failure": int((lab == 0).sum()),
+            "unlabelled": int((lab == UNLABELLED).sum()),
+            "reasons": dict(collections.Counter(r for r in a["reason"][m].tolist() if r)),
+            "categories": dict(sorted(cats.items())),
+        }
+    return {"root": str(root), "sample_kind": kind.value, "num_points": npts,
+            "num_samples": len(a["label"]), "directories": len(dirs), "scenes": per_scene}
+
+
+def _print_stats(st: Mapping[str, Any]) -> None:
+    print(f"{st['root']}: {st['num_samples']} {st['sample_kind']} samples of "
+          f"{st['num_points']}-point clouds in {st['directories']} director"
+          f"{'y' if st['directories'] == 1 else 'ies'}")
+    for scene, s in st["scenes"].items():
+        labelled = s["success"] + s["failure"]
+        rate = f"{s['success'] / labelled:.1%}" if labelled else "n/a"
+        print(f"  {scene}: {s['samples']} samples, {s['piles']} piles, success {s['success']} /"
+              f" failure {s['failure']} (success rate {rate})"
+              + (f", unlabelled {s['unlabelled']}" if s["unlabelled"] else ""))
+        if s["reasons"]:
+            print("    failure reasons: " + ", ".join(f"{k} {v}" for k, v in
+                                                      sorted(s["reasons"].items())))
+        print("    category mix (garments over samples): "
+              + (", ".join(f"{k} {v}" for k, v in s["categories"].items()) or "none"))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m affordance.dataset",
+                                description="Inspect an affordance dataset directory.")
+    sub = p.add_subparsers(dest="command", required=True)
+    st = sub.add_parser("stats", help="counts per scene, label balance, category mix")
+    st.add_argument("dir", help="dataset directory (or a root of per-worker directories)")
+    st.add_argument("--json", action="store_true", help="print the stats as JSON")
+    args = p.parse_args(argv)
+    try:
+        stats = dataset_stats(args.dir)
+    except DataError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(stats, indent=1))
+    else:
+        _print_stats(stats)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

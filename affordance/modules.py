@@ -1,0 +1,292 @@
+"""The three GarmentPile affordance modules on one PointNet++ backbone.
+
+* :class:`RetrievalAffordance` ``A_retrieve(p | O)``: PointNet++ feature per point -> MLP ->
+  sigmoid, trained on the outcome of a retrieval at ``p``.
+* :class:`PickAffordance` ``A_pick(p | O)``: the same network shape, trained on whether
+  picking at ``p`` (and placing at the place module's best point) improved the scene.
+* :class:`PlaceAffordance` ``A_place(p | O, p_pick)``: two encoders; the pick point's feature
+  from one is concatenated with every point's feature from the other -> MLP -> sigmoid.
+
+Every model returns ``(B, N)`` scores in [0, 1] from :meth:`AffordanceModel.forward` and the
+pre-sigmoid values from :meth:`AffordanceModel.logits` (train on those: BCE-with-logits is
+BCE on the sigmoid, without its log(0) overflow). :class:`ModuleKind` names a module;
+:func:`build_model` and :func:`config_from_dict` are the registry.
+
+:class:`MarginRule` is the paper's label for an adaptation (pick-and-place): with
+``P_high`` the fraction of points whose retrieval affordance is above 0.9, the action is a
+success when ``P_high`` after minus before exceeds 0.1, or ``P_high`` after exceeds 0.5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .pointnet2 import PointNet2, PointNet2Config, SharedMLP, index_points, square_distance
+
+__all__ = [
+    "ModuleKind",
+    "ScoreConfig",
+    "RetrievalConfig",
+    "PickConfig",
+    "PlaceConfig",
+    "AffordanceModel",
+    "RetrievalAffordance",
+    "PickAffordance",
+    "PlaceAffordance",
+    "MarginRule",
+    "build_model",
+    "config_class",
+    "config_from_dict",
+    "high_affordance_ratio",
+    "snap_to_cloud",
+]
+
+
+class ModuleKind(enum.Enum):
+    RETRIEVAL = "retrieval"
+    PICK = "pick"
+    PLACE = "place"
+
+    @classmethod
+    def parse(cls, value: str | ModuleKind) -> ModuleKind:
+        """The kind named ``value``; a one-line error listing the valid names otherwise."""
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(str(value).strip().lower())
+        except ValueError:
+            valid = ", ".join(k.value for k in cls)
+            raise ValueError(f"unknown affordance module {value!r}; valid: {valid}") from None
+
+    @property
+    def conditioned_on_pick(self) -> bool:
+        return self is ModuleKind.PLACE
+
+
+# --------------------------------------------------------------------------- configs
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoreConfig:
+    """A per-point score network: PointNet++ ``encoder`` -> head (``hidden`` units, BN, ReLU,
+    ``dropout``) -> 1 logit."""
+
+    kind: ClassVar[ModuleKind] = ModuleKind.RETRIEVAL
+
+    encoder: PointNet2Config = dataclasses.field(default_factory=PointNet2Config)
+    hidden: int = 128
+    dropout: float = 0.5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.encoder, Mapping):
+            object.__setattr__(self, "encoder", PointNet2Config.from_dict(self.encoder))
+        if not isinstance(self.encoder, PointNet2Config):
+            raise TypeError(f"encoder must be a PointNet2Config, got {type(self.encoder).__name__}")
+        if self.hidden <= 0:
+            raise ValueError(f"hidden must be > 0, got {self.hidden}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @classmethod
+    def tiny(cls):
+        """Tiny encoder and head, for tests and smoke runs."""
+        return cls(encoder=PointNet2Config.tiny(), hidden=32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"encoder": self.encoder.to_dict(), "hidden": self.hidden, "dropout": self.dropout}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+        return cls(**dict(d))
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrievalConfig(ScoreConfig):
+    kind: ClassVar[ModuleKind] = ModuleKind.RETRIEVAL
+
+
+@dataclasses.dataclass(frozen=True)
+class PickConfig(ScoreConfig):
+    kind: ClassVar[ModuleKind] = ModuleKind.PICK
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaceConfig(ScoreConfig):
+    """Both encoders (pick-point features and place-point features) use ``encoder``'s sizes."""
+
+    kind: ClassVar[ModuleKind] = ModuleKind.PLACE
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def snap_to_cloud(points: Tensor, query: Tensor) -> Tensor:
+    """Index ``(B,)`` of the cloud point nearest to each ``query (B, 3)``."""
+    if query.shape != (points.shape[0], 3):
+        raise ValueError(f"query points must be (B, 3), got {tuple(query.shape)}")
+    q = query.to(points.dtype).unsqueeze(1)
+    return square_distance(q, points).squeeze(1).argmin(-1)
+
+
+def _pick_indices(points: Tensor, pick: Tensor) -> Tensor:
+    """Accept the pick as ``(B,)`` indices into the cloud or ``(B, 3)`` points (snapped)."""
+    B, N, _ = points.shape
+    if pick.dim() == 2 and pick.shape[-1] == 3 and pick.is_floating_point():
+        return snap_to_cloud(points, pick)
+    if pick.dim() != 1 or pick.shape[0] != B or pick.is_floating_point():
+        raise ValueError(f"pick must be (B,) int indices or (B, 3) points, got {tuple(pick.shape)}")
+    idx = pick.long()
+    if bool(((idx < 0) | (idx >= N)).any()):
+        raise ValueError(f"pick index out of range [0, {N})")
+    return idx
+
+
+def high_affordance_ratio(scores: Tensor, threshold: float = 0.9) -> Tensor:
+    """``P_high``: the fraction ``(B,)`` of points whose score exceeds ``threshold``."""
+    return (scores > threshold).float().mean(-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class MarginRule:
+    """The adaptation label: 1 when ``P_high`` gains more than ``min_gain`` or ends above
+    ``min_after`` (the original code's 0.1 and 0.5), ``P_high`` at ``high_threshold``."""
+
+    high_threshold: float = 0.9
+    min_gain: float = 0.1
+    min_after: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.high_threshold < 1.0:
+            raise ValueError(f"high_threshold must be in (0, 1), got {self.high_threshold}")
+
+    def label(self, p_high_before: Tensor, p_high_after: Tensor) -> Tensor:
+        return ((p_high_after - p_high_before) > self.min_gain) | (p_high_after > self.min_after)
+
+
+# --------------------------------------------------------------------------- models
+
+
+class _Head(nn.Module):
+    """Conv1d(k=1) -> BN -> ReLU -> dropout -> Conv1d(k=1) -> logit, as channel-last Linear
+    layers (the same maps, one GEMM each on (B*N, C))."""
+
+    def __init__(self, in_dim: int, hidden: int, dropout: float, eps: float) -> None:
+        super().__init__()
+        self.hidden = SharedMLP(in_dim, (hidden,), eps)
+        self.dropout = nn.Dropout(dropout)
+        self.out = nn.Linear(hidden, 1)
+
+    def finish(self, h: Tensor) -> Tensor:
+        """``h`` = the first layer's GEMM output (see :meth:`SharedMLP.affine`)."""
+        return self.out(self.dropout(self.hidden.activate(0, h))).squeeze(-1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        w, b = self.hidden.affine(0)
+        return self.finish(F.linear(x, w, b))
+
+
+class AffordanceModel(nn.Module):
+    """Base: ``logits(points, pick=None) -> (B, N)``; ``forward`` is its sigmoid."""
+
+    kind: ClassVar[ModuleKind]
+
+    def __init__(self, config: ScoreConfig) -> None:
+        super().__init__()
+        if type(config) is not _REGISTRY[self.kind][1]:
+            want = _REGISTRY[self.kind][1].__name__
+            raise TypeError(f"{type(self).__name__} needs a {want}, got {type(config).__name__}")
+        self.config = config
+
+    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+        return torch.sigmoid(self.logits(points, pick))
+
+
+class _PointScore(AffordanceModel):
+    def __init__(self, config: ScoreConfig) -> None:
+        super().__init__(config)
+        self.encoder = PointNet2(config.encoder)
+        self.head = _Head(self.encoder.feature_dim, config.hidden, config.dropout,
+                          config.encoder.bn_eps)
+
+    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+        if pick is not None:
+            raise ValueError(f"the {self.kind.value} module takes no pick point")
+        return self.head(self.encoder(points))
+
+
+class RetrievalAffordance(_PointScore):
+    """``A_retrieve(p | O)``: ``(B, N, 3)`` points -> ``(B, N)`` retrieval success scores."""
+
+    kind = ModuleKind.RETRIEVAL
+
+
+class PickAffordance(_PointScore):
+    """``A_pick(p | O)``: ``(B, N, 3)`` points -> ``(B, N)`` pick scores."""
+
+    kind = ModuleKind.PICK
+
+
+class PlaceAffordance(AffordanceModel):
+    """``A_place(p | O, p_pick)``: points ``(B, N, 3)`` and the pick (``(B,)`` indices into the
+    cloud, or ``(B, 3)`` points snapped to the nearest cloud point) -> ``(B, N)`` scores."""
+
+    kind = ModuleKind.PLACE
+
+    def __init__(self, config: PlaceConfig) -> None:
+        super().__init__(config)
+        self.pick_encoder = PointNet2(config.encoder)  # F^1_place: the pick point's feature
+        self.place_encoder = PointNet2(config.encoder)  # F^2_place: each candidate's feature
+        c = self.place_encoder.feature_dim
+        self.head = _Head(2 * c, config.hidden, config.dropout, config.encoder.bn_eps)
+
+    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+        if pick is None:
+            raise ValueError("the place module needs the pick point (index or 3-D point)")
+        idx = _pick_indices(points, pick)
+        f_pick = index_points(self.pick_encoder(points), idx.unsqueeze(1)).squeeze(1)  # (B, C)
+        f_place = self.place_encoder(points)  # (B, N, C)
+        c = f_place.shape[-1]
+        # W [f_p; f_pick] = W_a f_p + W_b f_pick: the pick half once per cloud, not per point,
+        # and no (B, N, 2C) concatenation.
+        w, b = self.head.hidden.affine(0)
+        h = F.linear(f_place, w[:, :c]) + F.linear(f_pick, w[:, c:], b).unsqueeze(1)
+        return self.head.finish(h)
+
+
+# --------------------------------------------------------------------------- registry
+
+
+_REGISTRY: dict[ModuleKind, tuple[type[AffordanceModel], type[ScoreConfig]]] = {
+    ModuleKind.RETRIEVAL: (RetrievalAffordance, RetrievalConfig),
+    ModuleKind.PICK: (PickAffordance, PickConfig),
+    ModuleKind.PLACE: (PlaceAffordance, PlaceConfig),
+}
+
+
+def config_class(kind: str | ModuleKind) -> type[ScoreConfig]:
+    return _REGISTRY[ModuleKind.parse(kind)][1]
+
+
+def config_from_dict(kind: str | ModuleKind, d: Mapping[str, Any]) -> ScoreConfig:
+    return config_class(kind).from_dict(d)
+
+
+def build_model(kind: str | ModuleKind, config: ScoreConfig | None = None) -> AffordanceModel:
+    """A fresh model of ``kind`` (paper sizes unless ``config`` is given)."""
+    k = ModuleKind.parse(kind)
+    model_cls, cfg_cls = _REGISTRY[k]
+    return model_cls(config if config is not None else cfg_cls())

@@ -1,0 +1,499 @@
+"""Offline training of the retrieval, pick and place affordance modules (BCE, as the paper).
+
+CLI::
+
+    python -m affordance.train --module retrieval --data DIR [--scene S] [--epochs E]
+        [--batch-size B] [--out DIR] [--resume] [--seed S] [--device cpu|cuda]
+
+Supervision: retrieval, the score at ``action_index``; pick, the score at ``pick_index``;
+place, the score at ``place_index`` given ``pick_index``. Adaptation data without labels is
+labelled with ``--retrieval-checkpoint`` by the margin rule (:class:`~.modules.MarginRule`).
+Defaults follow the paper: Adam lr 8e-4, weight decay 1e-4, batch 128 (place 64), 120 epochs
+for retrieval and 80 for pick/place.
+
+Every epoch writes ``last.pt`` (and ``best.pt`` on a new lowest held-out loss), ``metrics.csv``
+and ``curve.png`` into ``--out``; ``--resume`` continues from ``last.pt`` with its optimizer
+state up to ``--epochs`` in total. The same loop serves code: :func:`train` (a dataset
+directory) and :func:`train_arrays` (in-memory arrays, e.g. an online stage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import enum
+import io
+import math
+import os
+import pathlib
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .data import DataError, ShardDataset, Split
+from .modules import (
+    AffordanceModel,
+    MarginRule,
+    ModuleKind,
+    ScoreConfig,
+    build_model,
+    config_class,
+    high_affordance_ratio,
+)
+
+__all__ = [
+    "Device",
+    "ModelSize",
+    "TrainConfig",
+    "TrainResult",
+    "TrainError",
+    "ArrayData",
+    "train",
+    "train_arrays",
+    "fit",
+    "evaluate",
+    "binary_metrics",
+    "auroc",
+    "label_adaptation",
+    "main",
+]
+
+PAPER_EPOCHS = {ModuleKind.RETRIEVAL: 120, ModuleKind.PICK: 80, ModuleKind.PLACE: 80}
+# The place module runs two encoders per sample, hence half the batch.
+PAPER_BATCH = {ModuleKind.RETRIEVAL: 128, ModuleKind.PICK: 128, ModuleKind.PLACE: 64}
+CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_accuracy", "val_precision",
+              "val_recall", "val_auroc", "lr", "epoch_time_s", "train_samples_per_s")
+
+
+class TrainError(RuntimeError):
+    """A training run that cannot start (bad output directory, device, labels)."""
+
+
+class Device(enum.Enum):
+    CPU = "cpu"
+    CUDA = "cuda"
+
+
+class ModelSize(enum.Enum):
+    PAPER = "paper"
+    TINY = "tiny"  # for tests and smoke runs
+
+    def config(self, kind: ModuleKind) -> ScoreConfig:
+        cls = config_class(kind)
+        return cls() if self is ModelSize.PAPER else cls.tiny()
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    module: ModuleKind = ModuleKind.RETRIEVAL
+    data: str | None = None  # dataset directory; None with train_arrays
+    out: str = "runs/affordance"
+    scene: str | None = None
+    epochs: int | None = None  # total; None: the paper's (120 retrieval, 80 pick/place)
+    batch_size: int | None = None  # None: the paper's (128, place 64)
+    lr: float = 8e-4
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.1
+    seed: int = 0
+    device: Device = Device.CPU
+    resume: bool = False
+    model_size: ModelSize = ModelSize.PAPER
+    init_from: str | None = None  # start from these weights (not their optimizer)
+    retrieval_checkpoint: str | None = None  # labels adaptation data by the margin rule
+    margin: MarginRule = MarginRule()
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "module", ModuleKind.parse(self.module))
+        set_(self, "device", Device(self.device))
+        set_(self, "model_size", ModelSize(self.model_size))
+        if isinstance(self.margin, Mapping):
+            set_(self, "margin", MarginRule(**self.margin))
+        if self.epochs is None:
+            set_(self, "epochs", PAPER_EPOCHS[self.module])
+        if self.batch_size is None:
+            set_(self, "batch_size", PAPER_BATCH[self.module])
+        if self.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0 or self.weight_decay < 0:
+            raise ValueError(f"need lr > 0 and weight decay >= 0, got {self.lr}, "
+                             f"{self.weight_decay}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val fraction must be in [0, 1), got {self.val_fraction}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.update(module=self.module.value, device=self.device.value,
+                 model_size=self.model_size.value)
+        return d
+
+
+@dataclasses.dataclass
+class TrainResult:
+    out_dir: pathlib.Path
+    last_checkpoint: pathlib.Path
+    best_checkpoint: pathlib.Path | None
+    epoch: int  # epochs completed in total (resumed ones included)
+    step: int
+    history: list[dict[str, float]]
+    model: AffordanceModel
+
+
+@dataclasses.dataclass(frozen=True)
+class ArrayData:
+    """In-memory samples: ``points`` (M, N, 3), ``labels`` (M,) 0/1, ``index`` (M,) the
+    supervised point, ``pick_index`` (M,) for the place module."""
+
+    points: np.ndarray
+    labels: np.ndarray
+    index: np.ndarray
+    pick_index: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        m = len(self.points)
+        if np.ndim(self.points) != 3 or np.shape(self.points)[2] != 3:
+            raise ValueError(f"points must be (M, N, 3), got {np.shape(self.points)}")
+        for name in ("labels", "index") + (("pick_index",) if self.pick_index is not None
+                                           else ()):
+            if np.shape(getattr(self, name)) != (m,):
+                raise ValueError(f"{name} must be ({m},), got {np.shape(getattr(self, name))}")
+
+
+class _ArrayDataset(Dataset):
+    def __init__(self, d: ArrayData) -> None:
+        self.points = torch.as_tensor(np.asarray(d.points, dtype=np.float32))
+        self.labels = torch.as_tensor(np.asarray(d.labels, dtype=np.float32))
+        self.index = torch.as_tensor(np.asarray(d.index, dtype=np.int64))
+        self.pick = None if d.pick_index is None else torch.as_tensor(
+            np.asarray(d.pick_index, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        item = {"points": self.points[i], "label": self.labels[i], "index": self.index[i]}
+        if self.pick is not None:
+            item["pick_index"] = self.pick[i]
+        return item
+
+    def summary(self) -> dict[str, Any]:
+        return {"source": "arrays", "num_samples": len(self),
+                "positives": int(self.labels.sum().item())}
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve: the probability that a random positive outscores a random
+    negative (ties count half), from average ranks. NaN when a class is missing."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel().astype(bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s), dtype=np.float64)
+    sorted_s = s[order]
+    # Tied scores share the average of the ranks they span.
+    starts = np.flatnonzero(np.r_[True, sorted_s[1:] != sorted_s[:-1]])
+    ends = np.r_[starts[1:], len(s)]
+    avg = (starts + ends + 1) / 2.0  # 1-based ranks starts+1 .. ends
+    ranks[order] = np.repeat(avg, ends - starts)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def binary_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.5
+                   ) -> dict[str, float]:
+    """Accuracy, precision, recall (at ``threshold``) and AUROC; NaN where undefined."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel().astype(bool)
+    if len(s) == 0:
+        return {k: float("nan") for k in ("accuracy", "precision", "recall", "auroc")}
+    pred = s > threshold
+    tp = int((pred & y).sum())
+    return {
+        "accuracy": float((pred == y).mean()),
+        "precision": tp / int(pred.sum()) if pred.any() else float("nan"),
+        "recall": tp / int(y.sum()) if y.any() else float("nan"),
+        "auroc": auroc(s, y),
+    }
+
+
+# --------------------------------------------------------------------------- loop pieces
+
+
+def _device(d: Device) -> torch.device:
+    if d is Device.CUDA and not torch.cuda.is_available():
+        raise TrainError("--device cuda requested but torch finds no CUDA device")
+    return torch.device(d.value)
+
+
+def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
+                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Logit at each sample's supervised point, and its label."""
+    points = batch["points"].to(device, non_blocking=True)
+    pick = batch.get("pick_index")
+    logits = model.logits(points, None if pick is None else pick.to(device))
+    idx = batch["index"].to(device).view(-1, 1)
+    return logits.gather(1, idx).squeeze(1), batch["label"].to(device).float()
+
+
+@torch.no_grad()
+def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
+             device: torch.device | str = "cpu") -> dict[str, float]:
+    """Held-out loss and :func:`binary_metrics` (model left in eval mode)."""
+    device = torch.device(device)
+    model.eval()
+    scores, labels, loss_sum = [], [], 0.0
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
+        logit, label = _batch_logits(model, batch, device)
+        loss_sum += F.binary_cross_entropy_with_logits(logit, label, reduction="sum").item()
+        scores.append(torch.sigmoid(logit).cpu().numpy())
+        labels.append(label.cpu().numpy())
+    n = sum(len(s) for s in scores)
+    if n == 0:
+        return {"loss": float("nan"), **binary_metrics(np.zeros(0), np.zeros(0))}
+    return {"loss": loss_sum / n, **binary_metrics(np.concatenate(scores),
+                                                   np.concatenate(labels))}
+
+
+@torch.no_grad()
+def label_adaptation(dataset: ShardDataset, retrieval: AffordanceModel, rule: MarginRule,
+                     batch_size: int = 16, device: torch.device | str = "cpu") -> None:
+    """Label every adaptation sample of ``dataset`` by the margin rule on ``P_high`` of the
+    retrieval map before (``points``) and after (``points_after``) the pick-and-place."""
+    device = torch.device(device)
+    retrieval.to(device).eval()
+    a = dataset.arrays
+    before, after = [], []
+    for i in range(0, len(dataset), batch_size):
+        for src, dst in ((a["points"], before), (a["points_after"], after)):
+            pts = torch.from_numpy(src[i:i + batch_size]).to(device)
+            dst.append(high_affordance_ratio(retrieval(pts), rule.high_threshold).cpu())
+    pb, pa = torch.cat(before), torch.cat(after)
+    dataset.set_labels(rule.label(pb, pa).numpy().astype(np.uint8), pb.numpy(), pa.numpy())
+
+
+def _write_csv(path: pathlib.Path, history: Sequence[Mapping[str, float]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(history)
+    _atomic_write(path, buf.getvalue().encode())
+
+
+def _write_curve(path: pathlib.Path, history: Sequence[Mapping[str, float]],
+                 title: str) -> None:
+    # The object API, not pyplot: no global backend switch, safe in any host process.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ep = [h["epoch"] for h in history]
+    fig = Figure(figsize=(9, 3.5))
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.plot(ep, [h["train_loss"] for h in history], "o-", label="train")
+    ax1.plot(ep, [h["val_loss"] for h in history], "o-", label="held-out")
+    ax1.set(xlabel="epoch", ylabel="BCE loss", title=title)
+    ax1.legend()
+    for key in ("val_accuracy", "val_auroc", "val_precision", "val_recall"):
+        ax2.plot(ep, [h[key] for h in history], "o-", label=key[4:])
+    ax2.set(xlabel="epoch", ylim=(0, 1.02), title="held-out")
+    ax2.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    _atomic_write(path, buf.getvalue())
+
+
+def _atomic_write(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
+        data_summary: Mapping[str, Any] | None = None) -> TrainResult:
+    """Train ``cfg.module`` on ``train_set`` for up to ``cfg.epochs`` epochs in total."""
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    device = _device(cfg.device)
+    model_cfg = cfg.model_size.config(cfg.module)
+    if len(train_set) == 0:
+        raise TrainError("no training samples (all piles held out, or an empty scene)")
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg.module, model_cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    done, step, history, best_loss = 0, 0, [], math.inf
+    if cfg.resume:
+        if not last_path.is_file():
+            raise TrainError(f"{last_path}: nothing to resume (no last.pt)")
+        loaded, meta = load_checkpoint(last_path, kind=cfg.module, config=model_cfg)
+        model.load_state_dict(loaded.state_dict())
+        if meta.optimizer_state is None:
+            raise CheckpointError(f"{last_path}: no optimizer state to resume from")
+        opt.load_state_dict(meta.optimizer_state)
+        done, step = meta.epoch, meta.step
+        history = list(meta.extra.get("history", []))
+        best_loss = float(meta.extra.get("best_loss", math.inf))
+    elif last_path.exists():
+        raise TrainError(f"{last_path} exists: pass --resume to continue, or pick another --out")
+    elif cfg.init_from:
+        loaded, _ = load_checkpoint(cfg.init_from, kind=cfg.module, config=model_cfg)
+        model.load_state_dict(loaded.state_dict())
+
+    summary = dict(data_summary or {})
+    for epoch in range(done + 1, cfg.epochs + 1):
+        # Seeds from (seed, epoch): a resumed run draws the same batches and dropout masks
+        # as an uninterrupted one, with no RNG state in the checkpoint.
+        torch.manual_seed(cfg.seed * 100_003 + epoch)
+        order = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+        loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=order)
+        model.train()
+        t0, loss_sum, seen = time.perf_counter(), 0.0, 0
+        bar = tqdm(loader, desc=f"{cfg.module.value} epoch {epoch}/{cfg.epochs}",
+                   disable=not cfg.progress, leave=False)
+        for batch in bar:
+            logit, label = _batch_logits(model, batch, device)
+            loss = F.binary_cross_entropy_with_logits(logit, label)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            loss_sum += loss.item() * len(label)
+            seen += len(label)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        train_time = time.perf_counter() - t0
+        if val_set is not None and len(val_set):
+            val = evaluate(model, val_set, cfg.batch_size, device)
+        else:
+            val = {"loss": float("nan"), **binary_metrics(np.zeros(0), np.zeros(0))}
+        row = {"epoch": epoch, "step": step, "train_loss": loss_sum / seen,
+               **{f"val_{k}": v for k, v in val.items()}, "lr": opt.param_groups[0]["lr"],
+               "epoch_time_s": time.perf_counter() - t0,
+               "train_samples_per_s": seen / train_time}
+        history.append(row)
+        # Best by held-out BCE (a proper score, defined even when a class is missing from a
+        # small split); without a held-out split, by training loss.
+        score = row["val_loss"] if math.isfinite(row["val_loss"]) else row["train_loss"]
+        extra = {"train_config": cfg.to_dict(), "history": history,
+                 "best_loss": min(best_loss, score)}
+        if score < best_loss:
+            best_loss = score
+            save_checkpoint(best_path, model, model_cfg, step, epoch, None, summary, row,
+                            extra=extra)
+        save_checkpoint(last_path, model, model_cfg, step, epoch, opt.state_dict(), summary,
+                        row, extra=extra)
+        _write_csv(out / "metrics.csv", history)
+        _write_curve(out / "curve.png", history, f"{cfg.module.value} affordance")
+        done = epoch
+        if cfg.progress:
+            tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f} val {row['val_loss']:.4f}"
+                       f" acc {row['val_accuracy']:.3f} auroc {row['val_auroc']:.3f}")
+    return TrainResult(out, last_path, best_path if best_path.exists() else None, done, step,
+                       history, model)
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    """Train on the dataset directory ``cfg.data`` (split by pile, see ShardDataset)."""
+    if not cfg.data:
+        raise TrainError("no --data directory given")
+    device = _device(cfg.device)  # fail before loading the data
+    kw = dict(kind=cfg.module, val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene,
+              require_labels=cfg.retrieval_checkpoint is None)
+    train_set = ShardDataset(cfg.data, split=Split.TRAIN, **kw)
+    val_set = ShardDataset(cfg.data, split=Split.VAL, **kw) if cfg.val_fraction > 0 else None
+    if cfg.retrieval_checkpoint:
+        if cfg.module is ModuleKind.RETRIEVAL:
+            raise TrainError("--retrieval-checkpoint labels pick/place data, not retrieval data")
+        retrieval, _ = load_checkpoint(cfg.retrieval_checkpoint, kind=ModuleKind.RETRIEVAL)
+        for ds in (train_set, val_set):
+            if ds is not None and len(ds):
+                label_adaptation(ds, retrieval, cfg.margin, device=device)
+    summary = {"train": train_set.summary(), "val": val_set.summary() if val_set else None}
+    return fit(cfg, train_set, val_set, summary)
+
+
+def train_arrays(cfg: TrainConfig, train_data: ArrayData, val_data: ArrayData | None = None
+                 ) -> TrainResult:
+    """Train on in-memory arrays (``cfg.data`` is ignored)."""
+    for d in (train_data, val_data):
+        if d is not None and (d.pick_index is None) == cfg.module.conditioned_on_pick:
+            need = "required" if cfg.module.conditioned_on_pick else "not used"
+            raise ValueError(f"pick_index is {need} for the {cfg.module.value} module")
+    train_set = _ArrayDataset(train_data)
+    val_set = _ArrayDataset(val_data) if val_data is not None else None
+    summary = {"train": train_set.summary(), "val": val_set.summary() if val_set else None}
+    return fit(cfg, train_set, val_set, summary)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m affordance.train",
+        description="Train a GarmentPile affordance module (BCE on executed outcomes).")
+    p.add_argument("--module", required=True, choices=[k.value for k in ModuleKind])
+    p.add_argument("--data", required=True, help="dataset directory (see affordance.data)")
+    p.add_argument("--scene", help="train on this scene only")
+    p.add_argument("--epochs", type=int, help="total epochs (default 120 retrieval, 80 pick/place)")
+    p.add_argument("--batch-size", type=int, help="default 128 (place 64)")
+    p.add_argument("--out", default="runs/affordance", help="output dir (default %(default)s)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", choices=[d.value for d in Device])
+    p.add_argument("--lr", type=float, default=8e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="fraction of piles held out (default %(default)s)")
+    p.add_argument("--model-size", default="paper", choices=[m.value for m in ModelSize])
+    p.add_argument("--init-from", help="start from this checkpoint's weights")
+    p.add_argument("--retrieval-checkpoint",
+                   help="label pick/place data by the margin rule with this retrieval model")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0: torch's default; 1 is faster on a busy machine)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    try:
+        cfg = TrainConfig(
+            module=a.module, data=a.data, out=a.out, scene=a.scene, epochs=a.epochs,
+            batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay,
+            val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
+            model_size=a.model_size, init_from=a.init_from,
+            retrieval_checkpoint=a.retrieval_checkpoint, progress=not a.no_progress)
+        result = train(cfg)
+    except (DataError, CheckpointError, TrainError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"trained {cfg.module.value} to epoch {result.epoch} ({result.step} steps): "
+          f"{result.last_checkpoint}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
