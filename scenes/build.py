@@ -1,0 +1,240 @@
+"""Build a garment pile in a scene, settle it, and write what a researcher inspects.
+
+    python -m scenes.build washer [--seed 0] [--garments 5] [--out DIR] [--usda]
+
+Writes into DIR (default renders/<scene>-<seed>/): scene.usd (or .usda) with the
+fixture, every garment time-sampled over the settling and the scene camera;
+pointcloud.npz; rgb.png, depth.png, pointcloud.png from the scene camera; summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _palette(k: int) -> np.ndarray:
+    from matplotlib import colormaps
+
+    return np.asarray(colormaps["tab10"].colors)[np.arange(k) % 10]
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    os.close(fd)
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -> dict:
+    """Write USD, point cloud, PNGs and summary for a built pile; return the summary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from scenes.observe import observe, render_scene
+    from taichi_garment.camera import save_png, shade
+    from taichi_garment.usd import StageWriter
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = pile.config
+    camera = cfg.camera.camera()
+    model = pile.model
+    x = pile.positions()
+    render = render_scene(camera, pile.fixture, model, x)
+    cloud = observe(render, seed=pile.seed)
+    colors = _palette(pile.num_garments)
+
+    # USD: fixture, garments with their motion, camera.
+    usd_path = out / ("scene.usda" if usda else "scene.usd")
+    frames, times = pile.frames, pile.frame_times
+    if max_frames and len(frames) > max_frames:
+        pick = np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))
+        frames, times = [frames[i] for i in pick], [times[i] for i in pick]
+    writer = StageWriter(usd_path, fps=60.0)
+    for name, v, f in pile.fixture.meshes():
+        writer.add_static_mesh(name, v, f)
+    offsets = model.particle_offsets
+    names = []
+    for g, mesh in enumerate(pile.garments):
+        names.append(writer_name := f"g{g}_{mesh.category.value}")
+        writer.add_garment(
+            writer_name,
+            np.asarray(mesh.triangles),
+            color=tuple(colors[g]),
+            num_vertices=int(offsets[g + 1] - offsets[g]),
+        )
+    for frame, t in zip(frames, times):
+        code = round(t * 60.0)
+        writer.add_frame(
+            code, {names[g]: frame[offsets[g] : offsets[g + 1]] for g in range(pile.num_garments)}
+        )
+    writer.set_time_range(round(times[0] * 60.0), round(times[-1] * 60.0))
+    writer.add_camera("scene_camera", camera)
+    writer.save()
+
+    intr = camera.intrinsics
+    _atomic_savez(
+        out / "pointcloud.npz",
+        points=cloud.points,
+        garment_ids=cloud.garment_ids,
+        num_visible=np.int64(cloud.num_visible),
+        padded=np.bool_(cloud.padded),
+        depth=render.depth.astype(np.float32),
+        labels=render.labels,
+        intrinsics=intr.matrix.astype(np.float64),
+        camera_to_world=np.asarray(camera.extrinsics, dtype=np.float64),
+        categories=np.array([m.category.value for m in pile.garments]),
+    )
+    save_png(out / "rgb.png", shade(render, colors))
+    depth = render.depth.copy()
+    finite = np.isfinite(depth)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    im = ax.imshow(np.where(finite, depth, np.nan), cmap="viridis")
+    fig.colorbar(im, ax=ax, label="depth (m)")
+    ax.set_axis_off()
+    fig.savefig(out / "depth.png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    fig = plt.figure(figsize=(6, 6))
+    ax = fig.add_subplot(projection="3d")
+    p = cloud.points
+    if len(p):
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c=colors[cloud.garment_ids % len(colors)])
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(f"{cfg.name} seed {pile.seed}: {len(p)} points")
+    fig.savefig(out / "pointcloud.png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+    summary = dict(
+        scene=cfg.name,
+        seed=pile.seed,
+        garments=[
+            dict(name=m.name, category=m.category.value, particles=int(offsets[g + 1] - offsets[g]))
+            for g, m in enumerate(pile.garments)
+        ],
+        particles=int(model.num_particles),
+        settle_time_s=round(float(pile.sim_time), 3),
+        build_wall_s=round(float(pile.wall_time), 2),
+        attempts=int(pile.attempts),
+        visible_garment_points=int(cloud.num_visible),
+        point_cloud_padded=bool(cloud.padded),
+        usd_frames=len(frames),
+        files=sorted(
+            str(p.name)
+            for p in [
+                usd_path,
+                out / "pointcloud.npz",
+                out / "rgb.png",
+                out / "depth.png",
+                out / "pointcloud.png",
+                out / "summary.json",
+            ]
+        ),
+    )
+    _atomic_text(out / "summary.json", json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv=None) -> int:
+    from scenes.config import scene_names
+
+    names = scene_names()
+    p = argparse.ArgumentParser(
+        prog="python -m scenes.build",
+        description="Build and settle a garment pile, write USD, point cloud and renders.",
+    )
+    p.add_argument("scene", help=f"one of: {', '.join(names)}")
+    p.add_argument("--seed", type=int, default=0, help="pile seed (same seed, same pile)")
+    p.add_argument("--garments", type=str, default=None, help="number of garments, 1-9")
+    p.add_argument("--out", type=Path, default=None, help="output folder")
+    p.add_argument("--usda", action="store_true", help="write text .usda instead of .usd")
+    p.add_argument("--frames", type=int, default=120, help="max time samples in the USD")
+    p.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
+    p.add_argument("--arch", default="auto", help="auto | cpu | gpu | cuda | vulkan | metal")
+    args = p.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.scene not in names:
+        return fail(f"unknown scene {args.scene!r}; valid scenes: {', '.join(names)}")
+    num = None
+    if args.garments is not None:
+        try:
+            num = int(args.garments)
+        except ValueError:
+            return fail(f"--garments must be an integer in [1, 9], got {args.garments!r}")
+        if not 1 <= num <= 9:
+            return fail(f"--garments must be an integer in [1, 9], got {num}")
+    if args.resolution is not None and not 0.005 <= args.resolution <= 0.2:
+        return fail("--resolution must be in [0.005, 0.2] m")
+    if args.frames < 2:
+        return fail("--frames must be >= 2")
+
+    from tqdm import tqdm
+
+    import taichi_garment as tg
+    from scenes.config import get_scene
+    from scenes.pile import PileError, build_pile
+    from taichi_garment.solver import SimulationDiverged
+
+    start = time.perf_counter()
+    try:
+        tg.init(args.arch)
+    except (RuntimeError, ValueError) as err:
+        return fail(str(err))
+    cfg = get_scene(args.scene)
+    out = args.out or Path("renders") / f"{args.scene}-{args.seed}"
+    bar = tqdm(desc=f"building {args.scene} pile", unit="stage", leave=False)
+
+    def progress(msg: str) -> None:
+        bar.set_postfix_str(msg[:60])
+        bar.update(1)
+
+    try:
+        pile = build_pile(
+            cfg,
+            args.seed,
+            num_garments=num,
+            resolution=args.resolution,
+            record_every=2,
+            progress=progress,
+        )
+    except (PileError, SimulationDiverged) as err:
+        bar.close()
+        return fail(str(err))
+    bar.close()
+    summary = write_outputs(pile, out, usda=args.usda, max_frames=args.frames)
+    summary["total_wall_s"] = round(time.perf_counter() - start, 2)
+    _atomic_text(out / "summary.json", json.dumps(summary, indent=2))
+    cats = ", ".join(g["category"] for g in summary["garments"])
+    print(
+        f"{args.scene} seed {args.seed}: {len(summary['garments'])} garments ({cats}), "
+        f"{summary['particles']} particles, settled in {summary['settle_time_s']} s simulated, "
+        f"{summary['total_wall_s']} s wall"
+    )
+    for name in summary["files"]:
+        print(f"  wrote {out / name}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

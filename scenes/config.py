@@ -1,0 +1,284 @@
+"""Scene configuration: frozen, validated dataclasses, and the registry of scenes.
+
+A scene is data: which fixture, where the camera is, where garments spawn, how the pile
+settles, the retrieval trajectory and the regions that judge success. The one code path
+in :mod:`scenes.pile` builds every scene from its config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from taichi_garment.garments import GarmentCategory
+from taichi_garment.solver import SolverConfig
+
+
+def _require(cond: bool, message: str) -> None:
+    if not cond:
+        raise ValueError(message)
+
+
+def _vec(value, name: str, n: int = 3) -> tuple[float, ...]:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    _require(arr.shape == (n,) and np.all(np.isfinite(arr)), f"{name} must be {n} finite floats")
+    return tuple(float(a) for a in arr)
+
+
+class FixtureKind(enum.Enum):
+    WASHER = "washer"
+    SOFA = "sofa"
+    BASKET = "basket"
+
+
+class Approach(enum.Enum):
+    """Heuristic gripper orientation for a retrieval (the paper's per-scene rule)."""
+
+    CAMERA_RAY = "camera_ray"  # washer: reach in along the viewing ray
+    TOP_DOWN = "top_down"  # sofa, basket: from above
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxRegion:
+    """Axis-aligned box [lo, hi] in m (world frame)."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    def __post_init__(self):
+        object.__setattr__(self, "lo", _vec(self.lo, "lo"))
+        object.__setattr__(self, "hi", _vec(self.hi, "hi"))
+        _require(all(a < b for a, b in zip(self.lo, self.hi)), "BoxRegion needs lo < hi")
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,3) m -> (N,) bool."""
+        p = np.asarray(points)
+        return np.all((p >= self.lo) & (p <= self.hi), axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderRegion:
+    """Solid cylinder: points within ``radius`` m of the axis through ``center`` along the
+    unit ``axis``, and within ``half_length`` m of the centre along it."""
+
+    center: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    radius: float
+    half_length: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _vec(self.center, "center"))
+        a = np.asarray(_vec(self.axis, "axis"))
+        _require(np.linalg.norm(a) > 0, "axis must be non-zero")
+        object.__setattr__(self, "axis", tuple(float(c) for c in a / np.linalg.norm(a)))
+        _require(self.radius > 0 and self.half_length > 0, "radius, half_length must be > 0")
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        d = np.asarray(points) - self.center
+        along = d @ np.asarray(self.axis)
+        radial = np.linalg.norm(d - along[:, None] * np.asarray(self.axis), axis=1)
+        return (np.abs(along) <= self.half_length) & (radial <= self.radius)
+
+
+Region = BoxRegion | CylinderRegion
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera: position m, yaw about +z from +x (deg), pitch down (deg), image size
+    in pixels and vertical field of view (deg)."""
+
+    position: tuple[float, float, float]
+    yaw_deg: float = 0.0
+    pitch_deg: float = 0.0
+    width: int = 512
+    height: int = 512
+    fov_y_deg: float = 40.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", _vec(self.position, "camera position"))
+        _require(16 <= self.width <= 4096 and 16 <= self.height <= 4096, "bad image size")
+        _require(1.0 < self.fov_y_deg < 170.0, "fov_y_deg must be in (1, 170)")
+
+    def camera(self):
+        from taichi_garment.camera import Camera, CameraIntrinsics
+
+        intr = CameraIntrinsics.from_fov(self.width, self.height, self.fov_y_deg)
+        return Camera.from_position_pitch(
+            self.position, self.yaw_deg, self.pitch_deg, intrinsics=intr
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadingConfig:
+    """Build the pile in a loading pose of the container, then turn it into place.
+
+    Front-loading washers are filled through the door, but a pile is simplest to make by
+    dropping garments into an upright drum: the pile is settled in the upright drum
+    (``pivot`` m is the drum centre there), then rotated rigidly (an isometry, so no spring
+    is strained) by ``angle_deg`` about ``axis`` and moved to ``target`` m. While loading,
+    the container's wall extends ``funnel`` m higher so long garments fall in.
+    """
+
+    pivot: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    angle_deg: float
+    target: tuple[float, float, float]
+    funnel: float = 0.5
+
+    def __post_init__(self):
+        _require(0 <= self.funnel <= 3, "funnel must be in [0, 3] m")
+        for name in ("pivot", "axis", "target"):
+            object.__setattr__(self, name, _vec(getattr(self, name), name))
+
+    def rotation(self) -> np.ndarray:
+        a = np.asarray(self.axis) / np.linalg.norm(self.axis)
+        t = math.radians(self.angle_deg)
+        k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        return np.eye(3) + math.sin(t) * k + (1 - math.cos(t)) * (k @ k)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points) - self.pivot) @ self.rotation().T + self.target
+
+
+@dataclasses.dataclass(frozen=True)
+class SpawnConfig:
+    """Where and how garments are dropped into the fixture, one after another.
+
+    Attributes:
+        center: (3,) m, x-y centre of the drop and the floor of the stack height search.
+        jitter_xy: m, uniform random x-y offset of each drop.
+        drop_gap: m, clearance between the lowest point of a garment and the pile top.
+        tilt_deg: (min, max) tilt of the garment plane from horizontal; 90 drops it
+            hanging, so it folds onto itself as it lands (cluttered, not flat).
+        min_drop_height: m, lowest point of a garment is at least this high.
+    """
+
+    center: tuple[float, float, float]
+    jitter_xy: float = 0.05
+    drop_gap: float = 0.05
+    tilt_deg: tuple[float, float] = (60.0, 90.0)
+    min_drop_height: float = 0.5
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _vec(self.center, "spawn center"))
+        _require(self.jitter_xy >= 0 and self.drop_gap >= 0, "jitter_xy, drop_gap must be >= 0")
+        lo, hi = self.tilt_deg
+        _require(0.0 <= lo <= hi <= 90.0, "tilt_deg must be 0 <= min <= max <= 90")
+
+
+@dataclasses.dataclass(frozen=True)
+class SettleConfig:
+    """When a pile counts as at rest.
+
+    Attributes:
+        rest_speed: m/s; at rest when the RMS particle speed stays below it.
+        max_time_per_garment: s of simulation allowed after each drop.
+        final_time: s, cap of the final settle (after loading, if any).
+        min_time_per_garment: s, always simulated after a drop (it must land first).
+    """
+
+    rest_speed: float = 0.03
+    max_time_per_garment: float = 2.0
+    min_time_per_garment: float = 0.6
+    final_time: float = 2.0
+
+    def __post_init__(self):
+        _require(self.rest_speed > 0, "rest_speed must be > 0 m/s")
+        _require(0 < self.min_time_per_garment <= self.max_time_per_garment, "bad settle times")
+        _require(self.final_time >= 0, "final_time must be >= 0 s")
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrievalConfig:
+    """The fixed retrieval trajectory and the success rule of a scene.
+
+    ``waypoints`` are visited after the grasp; a ``None`` coordinate keeps the handle's
+    current value (e.g. lift straight up: ``(None, None, 1.05)``).
+    """
+
+    approach: Approach
+    waypoints: tuple[tuple[float | None, float | None, float | None], ...]
+    target_region: Region
+    grasp_radius: float = 0.02
+    speed: float = 0.5
+    floor_height: float = 0.05
+    floor_fraction: float = 0.02
+    release_settle_time: float = 1.0
+
+    def __post_init__(self):
+        _require(len(self.waypoints) > 0, "a retrieval needs at least one waypoint")
+        _require(0 < self.grasp_radius < 0.2, "grasp_radius must be in (0, 0.2) m")
+        _require(0 < self.speed <= 5, "speed must be in (0, 5] m/s")
+        _require(0 < self.floor_fraction < 1, "floor_fraction must be in (0, 1)")
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """Everything that distinguishes one scene from another.
+
+    ``garment_scale`` uniformly scales generated garments (and their edge length, so the
+    particle count is unchanged): particle contact keeps cloth layers about 0.8 edge
+    lengths apart, so a pile is bulkier than real laundry and a small container holds
+    smaller garments.
+    """
+
+    name: str
+    fixture: FixtureKind
+    camera: CameraConfig
+    spawn: SpawnConfig
+    pile_region: Region
+    retrieval: RetrievalConfig
+    loading: LoadingConfig | None = None
+    settle: SettleConfig = SettleConfig()
+    solver: SolverConfig = SolverConfig()
+    fixture_friction: float = 0.6
+    num_garments: tuple[int, int] = (3, 5)
+    categories: tuple[GarmentCategory, ...] = tuple(GarmentCategory)
+    resolution_scale: float = 1.0
+    garment_scale: float = 1.0
+    max_outside_fraction: float = 0.05
+    max_pile_attempts: int = 6
+
+    def __post_init__(self):
+        lo, hi = self.num_garments
+        _require(1 <= lo <= hi <= 9, "num_garments must satisfy 1 <= min <= max <= 9")
+        _require(len(self.categories) >= 1, "at least one garment category")
+        _require(self.resolution_scale > 0, "resolution_scale must be > 0")
+        _require(0.2 <= self.garment_scale <= 2.0, "garment_scale must be in [0.2, 2]")
+        _require(0 <= self.max_outside_fraction < 1, "max_outside_fraction in [0, 1)")
+        _require(self.fixture_friction >= 0, "fixture_friction must be >= 0")
+
+    def replace(self, **changes) -> SceneConfig:
+        return dataclasses.replace(self, **changes)
+
+
+_REGISTRY: dict[str, Callable[[], SceneConfig]] = {}
+
+
+def register(name: str):
+    """Decorator: register a zero-argument factory of a :class:`SceneConfig`."""
+
+    def deco(factory):
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def scene_names() -> tuple[str, ...]:
+    from scenes import library  # noqa: F401  (registers the built-in scenes)
+
+    return tuple(sorted(_REGISTRY))
+
+
+def get_scene(name: str) -> SceneConfig:
+    """The config of a registered scene; an unknown name lists the valid ones."""
+    names = scene_names()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown scene {name!r}; valid scenes: {', '.join(names)}")
+    return _REGISTRY[name]()

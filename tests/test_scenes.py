@@ -1,0 +1,167 @@
+"""Scenes: fixtures, pile generation, observation, USD output and the build CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from scenes.config import BoxRegion, CylinderRegion, get_scene, scene_names
+from scenes.fixtures import build_fixture
+from scenes.pile import build_pile, outside_fractions
+from taichi_garment.colliders import ColliderSet
+from taichi_garment.garments import GarmentCategory
+
+COARSE = 0.04  # garment edge length for tests, m
+# Compact categories keep the coarse (hence bulky) test piles inside small fixtures.
+SMALL = (
+    GarmentCategory.SKIRT,
+    GarmentCategory.UNDERPANTS,
+    GarmentCategory.HAT,
+    GarmentCategory.TOP,
+)
+
+
+def small_config(name):
+    return get_scene(name).replace(max_pile_attempts=8, categories=SMALL)
+
+
+@pytest.fixture(scope="module")
+def piles(ti_cpu):
+    """One small settled pile per scene (2 garments, coarse), built once for the module."""
+    return {
+        name: build_pile(
+            small_config(name), seed=3, num_garments=2, resolution=COARSE, record_every=4
+        )
+        for name in scene_names()
+    }
+
+
+def test_registry_lists_valid_names_on_error():
+    assert set(scene_names()) == {"washer", "sofa", "basket"}
+    with pytest.raises(ValueError, match="valid scenes: basket, sofa, washer"):
+        get_scene("kitchen")
+
+
+def test_configs_are_frozen_and_validated():
+    cfg = get_scene("washer")
+    with pytest.raises(AttributeError):
+        cfg.name = "other"
+    with pytest.raises(ValueError, match="num_garments"):
+        cfg.replace(num_garments=(4, 2))
+    with pytest.raises(ValueError, match="lo < hi"):
+        BoxRegion(lo=(0, 0, 0), hi=(0, 1, 1))
+
+
+def test_regions_contain():
+    box = BoxRegion(lo=(0, 0, 0), hi=(1, 1, 1))
+    assert box.contains(np.array([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]])).tolist() == [True, False]
+    cyl = CylinderRegion(center=(0, 0, 0), axis=(1, 0, 0), radius=0.2, half_length=0.5)
+    pts = np.array([[0.4, 0.1, 0.1], [0.6, 0, 0], [0, 0.25, 0]])
+    assert cyl.contains(pts).tolist() == [True, False, False]
+
+
+@pytest.mark.parametrize("name", ["washer", "sofa", "basket"])
+def test_fixture_meshes_lie_on_collider_surfaces(name):
+    fixture = build_fixture(get_scene(name).fixture, 0.5)
+    colliders = ColliderSet.from_colliders(fixture.colliders)
+    for part, verts, tris in fixture.meshes():
+        assert len(tris) > 0, part
+        d = colliders.sdf_and_grad(verts)[0]
+        assert np.abs(d).max() < 2e-3, part  # the render mesh is what the cloth touches
+
+
+@pytest.mark.parametrize("name", ["washer", "sofa", "basket"])
+def test_pile_settles_inside_fixture(piles, name):
+    pile = piles[name]
+    cfg = pile.config
+    x = pile.positions()
+    assert pile.num_garments == 2
+    assert np.all(np.isfinite(x))
+    assert outside_fractions(cfg, pile.model, x).max() <= cfg.max_outside_fraction
+    # At rest, and no particle inside the fixture deeper than a few millimetres.
+    v = pile.state.velocities()
+    assert np.sqrt((v**2).sum(1).mean()) < 3 * cfg.settle.rest_speed
+    sdf = ColliderSet.from_colliders(pile.fixture.colliders).sdf_and_grad(x)[0]
+    assert sdf.min() > -0.005
+
+
+def test_same_seed_same_pile(piles, ti_cpu):
+    first = piles["basket"]
+    again = build_pile(small_config("basket"), seed=3, num_garments=2, resolution=COARSE)
+    assert [g.name for g in again.garments] == [g.name for g in first.garments]
+    assert np.array_equal(again.positions(), first.positions())
+
+
+def test_observation_ids_match_visible_garments(piles):
+    from scenes.observe import observe, render_scene
+
+    pile = piles["sofa"]
+    render = render_scene(pile.config.camera.camera(), pile.fixture, pile.model, pile.positions())
+    cloud = observe(render, n=1024)
+    assert cloud.points.shape == (1024, 3) and cloud.garment_ids.shape == (1024,)
+    assert set(np.unique(cloud.garment_ids)) <= set(range(pile.num_garments))
+    x = pile.positions()
+    for g in np.unique(cloud.garment_ids):
+        pts = cloud.points[cloud.garment_ids == g]
+        mine = x[pile.model.garment_slice(int(g))]
+        dist = np.linalg.norm(pts[:, None] - mine[None], axis=2).min(axis=1)
+        assert np.percentile(dist, 95) < 0.03  # each labelled point lies on its garment
+
+
+def test_washer_camera_sees_garments_through_the_door(piles):
+    from scenes.observe import observe, render_scene
+
+    pile = piles["washer"]
+    render = render_scene(pile.config.camera.camera(), pile.fixture, pile.model, pile.positions())
+    assert (render.labels >= 0).sum() > 200  # garments visible
+    assert (render.labels == -2).sum() > (render.labels >= 0).sum()  # the cabinet occludes
+    cloud = observe(render)
+    assert cloud.points.shape == (4096, 3)
+
+
+def test_outputs_usd_round_trip(piles, tmp_path):
+    from pxr import Usd, UsdGeom
+
+    from scenes.build import write_outputs
+    from taichi_garment.usd import check_compliance
+
+    pile = piles["washer"]
+    summary = write_outputs(pile, tmp_path, usda=True, max_frames=20)
+    stage = Usd.Stage.Open(str(tmp_path / "scene.usda"))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    garments = [p for p in meshes if "/Garments/" in str(p.GetPath())]
+    assert len(garments) == 2 and len(meshes) >= 5
+    cams = [p for p in stage.Traverse() if p.IsA(UsdGeom.Camera)]
+    assert len(cams) == 1
+    points = UsdGeom.Mesh(garments[0]).GetPointsAttr()
+    times = points.GetTimeSamples()
+    assert 2 <= len(times) <= 20
+    last = np.asarray(points.Get(times[-1]))
+    o = pile.model.particle_offsets
+    assert np.allclose(last, pile.positions()[o[0] : o[1]], atol=1e-6)
+    assert check_compliance(tmp_path / "scene.usda") == []
+    data = np.load(tmp_path / "pointcloud.npz")
+    assert data["points"].shape == (4096, 3) and data["points"].dtype == np.float32
+    assert data["depth"].shape == (512, 512)
+    assert json.loads((tmp_path / "summary.json").read_text())["particles"] == summary["particles"]
+    for png in ("rgb.png", "depth.png", "pointcloud.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [(["kitchen"], "unknown scene 'kitchen'; valid scenes: basket, sofa, washer"),
+     (["washer", "--garments", "0"], "--garments must be an integer in [1, 9]"),
+     (["washer", "--garments", "many"], "--garments must be an integer in [1, 9]")],
+)  # fmt: skip
+def test_cli_bad_input_is_one_line(args, message):
+    out = subprocess.run(
+        [sys.executable, "-m", "scenes.build", *args], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 2
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0], out.stderr
