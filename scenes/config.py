@@ -195,22 +195,41 @@ class SettleConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RetrievalConfig:
-    """The fixed retrieval trajectory and the success rule of a scene.
+    """The fixed retrieval trajectory, the pick-and-place motion and the success rules.
 
     ``waypoints`` are visited after the grasp; a ``None`` coordinate keeps the handle's
     current value (e.g. lift straight up: ``(None, None, 1.05)``).
+
+    Judge (following the paper's code, scaled to our particle counts): the target touched
+    the floor when more than ``floor_fraction`` of its particles (the original's 50 of
+    ~2,500) are below ``floor_height`` m during the carry; another garment was dragged out
+    when more than ``dragged_fraction`` of its particles left the pile region; the target
+    was retrieved when more than half of its particles end in ``target_region``.
+
+    Attributes:
+        grasp_radius: m; every particle this close to the grasp point is attached.
+        snap_distance: m; an action point farther than this from every garment grasps
+            nothing.
+        speed: gripper speed, m/s.
+        place_lift: m, height above the pick and place points of a pick-and-place move.
+        release_settle_time: s simulated after a release.
     """
 
     approach: Approach
     waypoints: tuple[tuple[float | None, float | None, float | None], ...]
     target_region: Region
     grasp_radius: float = 0.02
-    speed: float = 0.5
+    snap_distance: float = 0.05
+    speed: float = 0.6
     floor_height: float = 0.05
     floor_fraction: float = 0.02
+    dragged_fraction: float = 0.25
+    place_lift: float = 0.15
     release_settle_time: float = 1.0
 
     def __post_init__(self):
+        _require(0 < self.dragged_fraction < 1, "dragged_fraction must be in (0, 1)")
+        _require(0 < self.place_lift < 1, "place_lift must be in (0, 1) m")
         _require(len(self.waypoints) > 0, "a retrieval needs at least one waypoint")
         _require(0 < self.grasp_radius < 0.2, "grasp_radius must be in (0, 0.2) m")
         _require(0 < self.speed <= 5, "speed must be in (0, 5] m/s")

@@ -1,0 +1,145 @@
+"""GarmentPileEnv: actions, the judge, snapshots, and the retrieval demo CLI."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from scenes.config import BoxRegion, get_scene
+from scenes.env import ActionKind, GarmentPileEnv, OutcomeReason
+from taichi_garment.garments import GarmentCategory
+
+SMALL = ("skirt", "underpants", "hat", "top")
+
+
+@pytest.fixture(scope="module")
+def env(ti_cpu):
+    env = GarmentPileEnv("sofa", seed=3, garments=2, resolution=0.04, categories=SMALL)
+    env.reset()
+    return env
+
+
+@pytest.fixture(scope="module")
+def start(env):
+    return env.snapshot(), env.observe()
+
+
+def _highest_point_of(obs, garment):
+    pts = obs.points[obs.garment_ids == garment]
+    return pts[np.argmax(pts[:, 2])]
+
+
+def test_observation_shapes(env, start):
+    _, obs = start
+    assert obs.points.shape == (4096, 3) and obs.points.dtype == np.float32
+    assert obs.garment_ids.shape == (4096,)
+    assert obs.garments_left == 2 and len(obs.categories) == 2
+    assert obs.depth.shape == (480, 640)
+
+
+def test_successful_retrieval_removes_the_garment(env, start):
+    snap, obs = start
+    env.restore(snap)
+    top = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
+    out = env.retrieve(_highest_point_of(obs, top))
+    assert out.kind is ActionKind.RETRIEVE
+    assert out.success and out.reason is OutcomeReason.SUCCESS, out
+    assert out.target == top and out.moved_out == ()
+    after = env.observe()
+    assert after.garments_left == 1 and top not in set(after.garment_ids.tolist())
+    assert not env.done
+
+
+def test_restore_replays_identically(env, start):
+    snap, obs = start
+    env.restore(snap)
+    p = obs.points[100]
+    first = env.retrieve(p)
+    x1 = env.pile.state.positions()
+    env.restore(snap)
+    second = env.retrieve(p)
+    assert (first.reason, first.target, first.sim_time) == (
+        second.reason,
+        second.target,
+        second.sim_time,
+    )
+    assert np.array_equal(x1, env.pile.state.positions())
+
+
+def test_point_far_from_garments_grasps_nothing(env, start):
+    snap, _ = start
+    env.restore(snap)
+    out = env.retrieve((5.0, 5.0, 5.0))
+    assert out.reason is OutcomeReason.NOTHING_GRASPED and not out.success
+    assert env.done
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.retrieve((0.0, 0.0, 0.5))
+
+
+def test_low_carry_touches_the_floor(ti_cpu):
+    cfg = get_scene("sofa")
+    low = cfg.replace(
+        retrieval=cfg.retrieval.__class__(
+            **{
+                **cfg.retrieval.__dict__,
+                "waypoints": ((None, None, 0.6), (-0.6, None, 0.1), (-0.9, -1.3, 0.1)),
+            }
+        )
+    )
+    env = GarmentPileEnv(low, seed=3, garments=2, resolution=0.04, categories=SMALL)
+    obs = env.reset()
+    out = env.retrieve(obs.points[np.argmax(obs.points[:, 2])])
+    assert out.reason is OutcomeReason.TARGET_TOUCHED_FLOOR
+    assert env.done
+
+
+def test_wide_grasp_drags_the_neighbour_out(ti_cpu):
+    cfg = get_scene("sofa")
+    wide = cfg.replace(
+        retrieval=cfg.retrieval.__class__(**{**cfg.retrieval.__dict__, "grasp_radius": 0.19})
+    )
+    env = GarmentPileEnv(wide, seed=3, garments=2, resolution=0.04, categories=SMALL)
+    obs = env.reset()
+    centre = obs.points.mean(axis=0)
+    out = env.retrieve(obs.points[np.argmin(np.linalg.norm(obs.points - centre, axis=1))])
+    assert len(out.held) == 2  # both garments came along
+    assert out.reason is OutcomeReason.OTHERS_DRAGGED_OUT and out.moved_out
+
+
+def test_pick_place_moves_the_garment(env, start):
+    snap, obs = start
+    env.restore(snap)
+    g = int(obs.garment_ids[0])
+    pick = _highest_point_of(obs, g)
+    before = env.garment_positions(g)
+    k = int(np.argmin(np.linalg.norm(before - pick, axis=1)))  # the grasped particle
+    place = before[k] + np.array([0.0, 0.3 if before[k, 1] < 0 else -0.3, 0.0])
+    env.record_every, env.frames = 1, []
+    out = env.pick_place(pick, place)
+    env.record_every = 0
+    assert out.kind is ActionKind.PICK_PLACE and out.target == g
+    track = np.array([x[env.pile.model.garment_slice(g)][k] for _, x in env.frames])
+    # Carried to 3 cm above the place point, then released.
+    assert np.linalg.norm(track - (place + (0, 0, 0.03)), axis=1).min() < 0.01
+    assert track[:, 2].max() > place[2] + 0.1  # lifted on the way
+    assert env.observe().garments_left == 2  # nothing was removed
+
+
+def test_categories_are_validated(ti_cpu):
+    with pytest.raises(ValueError, match="unknown garment category 'sock'"):
+        GarmentPileEnv("basket", categories=["sock"])
+    assert BoxRegion  # the judge's regions are plain data
+    assert GarmentCategory.TOP.value in SMALL
+
+
+def test_retrieve_cli_bad_point_is_one_line():
+    out = subprocess.run(
+        [sys.executable, "-m", "scenes.retrieve", "washer", "--point", "1,2"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--point must be three numbers" in lines[0]
