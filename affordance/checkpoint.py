@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from taichi_garment.atomic import atomic_write
+
 from .modules import AffordanceModel, ModuleKind, ScoreConfig, build_model, config_from_dict
 
 __all__ = ["CheckpointError", "CheckpointMeta", "save_checkpoint", "load_checkpoint", "FORMAT"]
@@ -74,20 +76,6 @@ def _plain(obj: Any, where: str) -> Any:
     raise TypeError(f"{where}: {type(obj).__name__} cannot go in a weights-only checkpoint")
 
 
-def _atomic_torch_save(payload: dict, path: pathlib.Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_checkpoint(
     path: os.PathLike | str,
     model: AffordanceModel,
@@ -121,7 +109,7 @@ def save_checkpoint(
         "extra": _plain(dict(extra or {}), "extra"),
         "torch_version": str(torch.__version__),  # TorchVersion is not weights-only loadable
     }
-    _atomic_torch_save(payload, path)
+    atomic_write(path, lambda f: torch.save(payload, f))
     return path
 
 
@@ -170,15 +158,17 @@ def load_checkpoint(
     if missing:
         raise _fail(path, f"checkpoint lacks {missing}")
     if ckpt["format_version"] != FORMAT_VERSION:
-        raise _fail(path, f"format version {ckpt['format_version']}, this code reads "
-                          f"{FORMAT_VERSION}")
+        raise _fail(
+            path, f"format version {ckpt['format_version']}, this code reads {FORMAT_VERSION}"
+        )
     try:
         stored_kind = ModuleKind.parse(ckpt["module"])
     except ValueError as e:
         raise _fail(path, str(e)) from None
     if kind is not None and stored_kind is not ModuleKind.parse(kind):
-        raise _fail(path, f"holds a {stored_kind.value} module, expected "
-                          f"{ModuleKind.parse(kind).value}")
+        raise _fail(
+            path, f"holds a {stored_kind.value} module, expected {ModuleKind.parse(kind).value}"
+        )
     try:
         stored_config = config_from_dict(stored_kind, ckpt["config"])
     except (TypeError, ValueError) as e:

@@ -67,6 +67,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from taichi_garment.atomic import atomic_write
+
 from .modules import ModuleKind
 
 __all__ = [
@@ -116,8 +118,15 @@ _COMMON = ("points", "garment_ids", "categories", "label", "scene", "pile_seed",
 _FIELDS = {
     SampleKind.RETRIEVAL: _COMMON + ("action_point", "action_index"),
     SampleKind.ADAPTATION: _COMMON
-    + ("pick_point", "pick_index", "place_point", "place_index", "points_after",
-       "p_high_before", "p_high_after"),
+    + (
+        "pick_point",
+        "pick_index",
+        "place_point",
+        "place_index",
+        "points_after",
+        "p_high_before",
+        "p_high_after",
+    ),
 }
 
 
@@ -160,8 +169,9 @@ def _common(s: Any) -> None:
     if gid.shape != (len(pts),):
         raise ValueError(f"garment_ids must be ({len(pts)},), got {gid.shape}")
     object.__setattr__(s, "garment_ids", gid.astype(np.int16))
-    cats = tuple(str(c) for c in ([s.categories] if isinstance(s.categories, str)
-                                  else s.categories))
+    cats = tuple(
+        str(c) for c in ([s.categories] if isinstance(s.categories, str) else s.categories)
+    )
     if len(gid) and gid.max() >= len(cats):
         raise ValueError(f"garment id {int(gid.max())} has no entry in categories {cats}")
     object.__setattr__(s, "categories", cats)
@@ -191,9 +201,11 @@ class RetrievalSample:
     def __post_init__(self) -> None:
         _common(self)
         object.__setattr__(self, "action_point", _point("action_point", self.action_point))
-        object.__setattr__(self, "action_index",
-                           _index("action_index", self.action_index, self.points,
-                                  self.action_point))
+        object.__setattr__(
+            self,
+            "action_index",
+            _index("action_index", self.action_index, self.points, self.action_point),
+        )
         if int(self.label) not in (0, 1):
             raise ValueError(f"retrieval label must be 0 or 1, got {self.label}")
         object.__setattr__(self, "label", int(self.label))
@@ -229,9 +241,11 @@ class AdaptationSample:
         for name in ("pick", "place"):
             p = _point(f"{name}_point", getattr(self, f"{name}_point"))
             object.__setattr__(self, f"{name}_point", p)
-            object.__setattr__(self, f"{name}_index",
-                               _index(f"{name}_index", getattr(self, f"{name}_index"),
-                                      self.points, p))
+            object.__setattr__(
+                self,
+                f"{name}_index",
+                _index(f"{name}_index", getattr(self, f"{name}_index"), self.points, p),
+            )
         if int(self.label) not in (0, 1, UNLABELLED):
             raise ValueError(f"adaptation label must be 0, 1 or {UNLABELLED}, got {self.label}")
         object.__setattr__(self, "label", int(self.label))
@@ -245,20 +259,6 @@ Sample = RetrievalSample | AdaptationSample
 
 def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-def _atomic_write_bytes(path: pathlib.Path, write) -> None:
-    """``write(f)`` into a temp file beside ``path``, fsync, then rename over ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_manifest(root: os.PathLike | str) -> dict:
@@ -276,8 +276,9 @@ def read_manifest(root: os.PathLike | str) -> dict:
     if not isinstance(m, dict) or m.get("format") != DATA_FORMAT:
         raise DataError(f"{path}: not a {DATA_FORMAT} manifest")
     if m.get("version") != DATA_VERSION:
-        raise DataError(f"{path}: format version {m.get('version')}, this code reads "
-                        f"{DATA_VERSION}")
+        raise DataError(
+            f"{path}: format version {m.get('version')}, this code reads {DATA_VERSION}"
+        )
     try:
         SampleKind(m["sample_kind"])
         int(m["num_points"])
@@ -331,11 +332,13 @@ class ShardWriter:
         if (self.root / MANIFEST).is_file():
             m = read_manifest(self.root)
             if m["sample_kind"] != self.sample_kind.value:
-                raise DataError(f"{self.root}: holds {m['sample_kind']} samples, "
-                                f"not {self.sample_kind.value}")
+                raise DataError(
+                    f"{self.root}: holds {m['sample_kind']} samples, not {self.sample_kind.value}"
+                )
             if num_points is not None and int(m["num_points"]) not in (0, num_points):
-                raise DataError(f"{self.root}: clouds of {m['num_points']} points, "
-                                f"not {num_points}")
+                raise DataError(
+                    f"{self.root}: clouds of {m['num_points']} points, not {num_points}"
+                )
             if num_points is not None:
                 m["num_points"] = int(num_points)
             if meta:
@@ -356,8 +359,11 @@ class ShardWriter:
             self._write_manifest()
         for stale in self.root.glob(".*.tmp"):  # a crash mid-write leaves these
             stale.unlink(missing_ok=True)
-        used = [int(_SHARD_RE.match(s["file"]).group(1)) for s in self._manifest["shards"]
-                if _SHARD_RE.match(s["file"])]
+        used = [
+            int(_SHARD_RE.match(s["file"]).group(1))
+            for s in self._manifest["shards"]
+            if _SHARD_RE.match(s["file"])
+        ]
         self._next = max(used, default=-1) + 1
 
     @property
@@ -379,8 +385,7 @@ class ShardWriter:
 
     def add(self, sample: Sample) -> None:
         if sample.kind is not self.sample_kind:
-            raise ValueError(f"a {sample.kind.value} sample in a {self.sample_kind.value} "
-                             "dataset")
+            raise ValueError(f"a {sample.kind.value} sample in a {self.sample_kind.value} dataset")
         n = len(sample.points)
         if self.num_points == 0:
             self._manifest["num_points"] = n
@@ -400,17 +405,19 @@ class ShardWriter:
             return None
         arrays = _stack(self._buffer, self.sample_kind)
         name = f"shard-{self._next:05d}.npz"
-        _atomic_write_bytes(self.root / name, lambda f: np.savez(f, **arrays))
+        atomic_write(self.root / name, lambda f: np.savez(f, **arrays))
         labels = collections.Counter(int(v) for v in arrays["label"])
         scenes = collections.Counter(str(v) for v in arrays["scene"])
         piles = sorted({(str(s), int(p)) for s, p in zip(arrays["scene"], arrays["pile_seed"])})
-        self._manifest["shards"].append({
-            "file": name,
-            "num_samples": len(self._buffer),
-            "scenes": dict(sorted(scenes.items())),
-            "labels": {str(k): v for k, v in sorted(labels.items())},
-            "piles": [list(p) for p in piles],
-        })
+        self._manifest["shards"].append(
+            {
+                "file": name,
+                "num_samples": len(self._buffer),
+                "scenes": dict(sorted(scenes.items())),
+                "labels": {str(k): v for k, v in sorted(labels.items())},
+                "piles": [list(p) for p in piles],
+            }
+        )
         self._manifest["num_samples"] += len(self._buffer)
         self._write_manifest()
         self._buffer.clear()
@@ -430,7 +437,7 @@ class ShardWriter:
     def _write_manifest(self) -> None:
         self._manifest["updated"] = _now()
         text = json.dumps(self._manifest, indent=1).encode()
-        _atomic_write_bytes(self.root / MANIFEST, lambda f: f.write(text))
+        atomic_write(self.root / MANIFEST, lambda f: f.write(text))
 
 
 def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]:
@@ -438,8 +445,9 @@ def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]
     out: dict[str, np.ndarray] = {
         "points": np.stack([s.points for s in samples]).astype(np.float32),
         "garment_ids": np.stack([s.garment_ids for s in samples]).astype(np.int16),
-        "categories": np.array([list(s.categories) + [""] * (g - len(s.categories))
-                                for s in samples], dtype=str),
+        "categories": np.array(
+            [list(s.categories) + [""] * (g - len(s.categories)) for s in samples], dtype=str
+        ),
         "label": np.array([s.label for s in samples], dtype=np.uint8),
         "scene": np.array([s.scene for s in samples], dtype=str),
         "pile_seed": np.array([s.pile_seed for s in samples], dtype=np.int64),
@@ -451,8 +459,9 @@ def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]
     else:
         for name in ("pick", "place"):
             out[f"{name}_point"] = np.stack([getattr(s, f"{name}_point") for s in samples])
-            out[f"{name}_index"] = np.array([getattr(s, f"{name}_index") for s in samples],
-                                            dtype=np.int32)
+            out[f"{name}_index"] = np.array(
+                [getattr(s, f"{name}_index") for s in samples], dtype=np.int32
+            )
         out["points_after"] = np.stack([s.points_after for s in samples]).astype(np.float32)
         for name in ("p_high_before", "p_high_after"):
             out[name] = np.array([getattr(s, name) for s in samples], dtype=np.float32)
@@ -474,19 +483,20 @@ def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[st
         raise DataError(f"{path}: unreadable shard ({type(e).__name__}: {e})") from None
     bad = [k for k, v in out.items() if len(v) != expect]
     if bad:
-        raise DataError(f"{path}: {bad} hold a different sample count than the manifest's "
-                        f"{expect}")
+        raise DataError(f"{path}: {bad} hold a different sample count than the manifest's {expect}")
     return out
 
 
 def _pad_cols(arrays: list[np.ndarray]) -> np.ndarray:
     g = max(a.shape[1] for a in arrays)
-    return np.concatenate([np.pad(a, ((0, 0), (0, g - a.shape[1])), constant_values="")
-                           for a in arrays])
+    return np.concatenate(
+        [np.pad(a, ((0, 0), (0, g - a.shape[1])), constant_values="") for a in arrays]
+    )
 
 
-def _load_dirs(dirs: Sequence[pathlib.Path], keys: Sequence[str],
-               kind: SampleKind | None) -> tuple[dict[str, np.ndarray], SampleKind, int]:
+def _load_dirs(
+    dirs: Sequence[pathlib.Path], keys: Sequence[str], kind: SampleKind | None
+) -> tuple[dict[str, np.ndarray], SampleKind, int]:
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     kinds, npts = set(), set()
     for d in dirs:
@@ -528,8 +538,9 @@ def pile_in_val(scene: str, pile_seed: int, val_fraction: float, seed: int = 0) 
     return _pile_u(scene, pile_seed, seed) < val_fraction
 
 
-def _val_mask(scene: np.ndarray, pile_seed: np.ndarray, val_fraction: float,
-              seed: int) -> np.ndarray:
+def _val_mask(
+    scene: np.ndarray, pile_seed: np.ndarray, val_fraction: float, seed: int
+) -> np.ndarray:
     piles = sorted({(str(s), int(p)) for s, p in zip(scene, pile_seed)})
     u = {p: _pile_u(*p, seed) for p in piles}
     val = {p for p in piles if u[p] < val_fraction}
@@ -578,8 +589,7 @@ class ShardDataset(Dataset):
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
         self.sample_kind = SampleKind.for_module(self.kind)
         keys = _FIELDS[self.sample_kind]
-        arrays, _, self.num_points = _load_dirs(_dataset_dirs(self.root), keys,
-                                                self.sample_kind)
+        arrays, _, self.num_points = _load_dirs(_dataset_dirs(self.root), keys, self.sample_kind)
         n = len(arrays["label"])
         keep = np.ones(n, dtype=bool)
         if scene is not None:
@@ -588,18 +598,22 @@ class ShardDataset(Dataset):
                 found = sorted(set(arrays["scene"].tolist()))
                 raise DataError(f"{self.root}: no samples of scene {scene!r}; scenes: {found}")
         if self.split is not Split.ALL:
-            val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction,
-                            seed)
+            val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction, seed)
             sub = val if self.split is Split.VAL else ~val
             idx = np.flatnonzero(keep)[sub]
         else:
             idx = np.flatnonzero(keep)
         self.arrays = {k: v[idx] for k, v in arrays.items()}
         if require_labels and self.num_unlabelled:
-            raise DataError(f"{self.root}: {self.num_unlabelled} adaptation samples are "
-                            "unlabelled; label them with a retrieval checkpoint first")
-        self._target = {ModuleKind.RETRIEVAL: "action_index", ModuleKind.PICK: "pick_index",
-                        ModuleKind.PLACE: "place_index"}[self.kind]
+            raise DataError(
+                f"{self.root}: {self.num_unlabelled} adaptation samples are "
+                "unlabelled; label them with a retrieval checkpoint first"
+            )
+        self._target = {
+            ModuleKind.RETRIEVAL: "action_index",
+            ModuleKind.PICK: "pick_index",
+            ModuleKind.PLACE: "place_index",
+        }[self.kind]
 
     def __len__(self) -> int:
         return len(self.arrays["label"])
@@ -608,8 +622,12 @@ class ShardDataset(Dataset):
     def num_unlabelled(self) -> int:
         return int((self.arrays["label"] == UNLABELLED).sum())
 
-    def set_labels(self, labels: np.ndarray, p_high_before: np.ndarray | None = None,
-                   p_high_after: np.ndarray | None = None) -> None:
+    def set_labels(
+        self,
+        labels: np.ndarray,
+        p_high_before: np.ndarray | None = None,
+        p_high_after: np.ndarray | None = None,
+    ) -> None:
         """Replace the (in-memory) labels, e.g. with the margin rule's."""
         labels = np.asarray(labels, dtype=np.uint8)
         if labels.shape != (len(self),) or not np.isin(labels, (0, 1)).all():
@@ -629,8 +647,9 @@ class ShardDataset(Dataset):
             "split": self.split.value,
             "num_samples": len(self),
             "num_points": self.num_points,
-            "num_piles": len({(s, int(p)) for s, p in zip(self.arrays["scene"],
-                                                          self.arrays["pile_seed"])}),
+            "num_piles": len(
+                {(s, int(p)) for s, p in zip(self.arrays["scene"], self.arrays["pile_seed"])}
+            ),
             "scenes": dict(collections.Counter(self.arrays["scene"].tolist())),
             "labels": {str(k): v for k, v in sorted(lab.items())},
         }
@@ -669,30 +688,45 @@ def dataset_stats(root: os.PathLike | str) -> dict[str, Any]:
             "reasons": dict(collections.Counter(r for r in a["reason"][m].tolist() if r)),
             "categories": dict(sorted(cats.items())),
         }
-    return {"root": str(root), "sample_kind": kind.value, "num_points": npts,
-            "num_samples": len(a["label"]), "directories": len(dirs), "scenes": per_scene}
+    return {
+        "root": str(root),
+        "sample_kind": kind.value,
+        "num_points": npts,
+        "num_samples": len(a["label"]),
+        "directories": len(dirs),
+        "scenes": per_scene,
+    }
 
 
 def _print_stats(st: Mapping[str, Any]) -> None:
-    print(f"{st['root']}: {st['num_samples']} {st['sample_kind']} samples of "
-          f"{st['num_points']}-point clouds in {st['directories']} director"
-          f"{'y' if st['directories'] == 1 else 'ies'}")
+    print(
+        f"{st['root']}: {st['num_samples']} {st['sample_kind']} samples of "
+        f"{st['num_points']}-point clouds in {st['directories']} director"
+        f"{'y' if st['directories'] == 1 else 'ies'}"
+    )
     for scene, s in st["scenes"].items():
         labelled = s["success"] + s["failure"]
         rate = f"{s['success'] / labelled:.1%}" if labelled else "n/a"
-        print(f"  {scene}: {s['samples']} samples, {s['piles']} piles, success {s['success']} /"
-              f" failure {s['failure']} (success rate {rate})"
-              + (f", unlabelled {s['unlabelled']}" if s["unlabelled"] else ""))
+        print(
+            f"  {scene}: {s['samples']} samples, {s['piles']} piles, success {s['success']} /"
+            f" failure {s['failure']} (success rate {rate})"
+            + (f", unlabelled {s['unlabelled']}" if s["unlabelled"] else "")
+        )
         if s["reasons"]:
-            print("    failure reasons: " + ", ".join(f"{k} {v}" for k, v in
-                                                      sorted(s["reasons"].items())))
-        print("    category mix (garments over samples): "
-              + (", ".join(f"{k} {v}" for k, v in s["categories"].items()) or "none"))
+            print(
+                "    failure reasons: "
+                + ", ".join(f"{k} {v}" for k, v in sorted(s["reasons"].items()))
+            )
+        print(
+            "    category mix (garments over samples): "
+            + (", ".join(f"{k} {v}" for k, v in s["categories"].items()) or "none")
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m affordance.dataset",
-                                description="Inspect an affordance dataset directory.")
+    p = argparse.ArgumentParser(
+        prog="python -m affordance.dataset", description="Inspect an affordance dataset directory."
+    )
     sub = p.add_subparsers(dest="command", required=True)
     st = sub.add_parser("stats", help="counts per scene, label balance, category mix")
     st.add_argument("dir", help="dataset directory (or a root of per-worker directories)")

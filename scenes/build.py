@@ -11,33 +11,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from taichi_garment.atomic import atomic_write, atomic_write_text
 
 
 def _palette(k: int) -> np.ndarray:
     from matplotlib import colormaps
 
     return np.asarray(colormaps["tab10"].colors)[np.arange(k) % 10]
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -> dict:
@@ -89,8 +75,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     writer.save()
 
     intr = camera.intrinsics
-    _atomic_savez(
-        out / "pointcloud.npz",
+    arrays = dict(
         points=cloud.points,
         garment_ids=cloud.garment_ids,
         num_visible=np.int64(cloud.num_visible),
@@ -101,6 +86,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
         camera_to_world=np.asarray(camera.extrinsics, dtype=np.float64),
         categories=np.array([m.category.value for m in pile.garments]),
     )
+    atomic_write(out / "pointcloud.npz", lambda f: np.savez_compressed(f, **arrays))
     save_png(out / "rgb.png", shade(render, colors))
     depth = render.depth.copy()
     finite = np.isfinite(depth)
@@ -148,7 +134,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
             ]
         ),
     )
-    _atomic_text(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
@@ -224,7 +210,7 @@ def main(argv=None) -> int:
     bar.close()
     summary = write_outputs(pile, out, usda=args.usda, max_frames=args.frames)
     summary["total_wall_s"] = round(time.perf_counter() - start, 2)
-    _atomic_text(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     cats = ", ".join(g["category"] for g in summary["garments"])
     print(
         f"{args.scene} seed {args.seed}: {len(summary['garments'])} garments ({cats}), "
