@@ -25,7 +25,6 @@ import dataclasses
 import enum
 import io
 import math
-import os
 import pathlib
 import sys
 import time
@@ -37,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
+
+from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .data import DataError, ShardDataset, Split
@@ -292,7 +293,8 @@ def _write_csv(path: pathlib.Path, history: Sequence[Mapping[str, float]]) -> No
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
     w.writeheader()
     w.writerows(history)
-    _atomic_write(path, buf.getvalue().encode())
+    data = buf.getvalue().encode()
+    atomic_write(path, lambda f: f.write(data))
 
 
 def _write_curve(path: pathlib.Path, history: Sequence[Mapping[str, float]],
@@ -316,13 +318,8 @@ def _write_curve(path: pathlib.Path, history: Sequence[Mapping[str, float]],
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
-    _atomic_write(path, buf.getvalue())
-
-
-def _atomic_write(path: pathlib.Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    data = buf.getvalue()
+    atomic_write(path, lambda f: f.write(data))
 
 
 # --------------------------------------------------------------------------- the loop
@@ -472,6 +469,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (0: torch's default; 1 is faster on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = p.add_argument_group("online stage (retrieval; needs --scene and --init-from)")
+    g.add_argument("--online", action="store_true",
+                   help="run the policy in the simulator and train on failures + offline data")
+    g.add_argument("--online-rounds", type=int, default=5)
+    g.add_argument("--online-episodes", type=int, default=4, help="episodes per round")
+    g.add_argument("--online-steps", type=int, default=50, help="optimiser steps per round")
+    g.add_argument("--garments", type=int, default=None, help="garments per online pile")
+    g.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
     return p
 
 
@@ -486,12 +491,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
             model_size=a.model_size, init_from=a.init_from,
             retrieval_checkpoint=a.retrieval_checkpoint, progress=not a.no_progress)
+        if a.online:
+            return _main_online(a, cfg)
         result = train(cfg)
     except (DataError, CheckpointError, TrainError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"trained {cfg.module.value} to epoch {result.epoch} ({result.step} steps): "
           f"{result.last_checkpoint}")
+    return 0
+
+
+def _main_online(a, cfg: TrainConfig) -> int:
+    from .online import OnlineConfig, online_train
+
+    if cfg.module is not ModuleKind.RETRIEVAL:
+        raise TrainError("--online trains the retrieval module")
+    if not a.scene or not a.init_from:
+        raise TrainError("--online needs --scene and --init-from (an offline checkpoint)")
+    online = OnlineConfig(scene=a.scene, rounds=a.online_rounds,
+                          episodes_per_round=a.online_episodes, steps_per_round=a.online_steps,
+                          garments=a.garments, resolution=a.resolution, seed=a.seed)
+    offline = ShardDataset(cfg.data, kind=cfg.module, split=Split.TRAIN,
+                           val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
+    result = online_train(cfg.init_from, offline, online, cfg.out, lr=cfg.lr,
+                          weight_decay=cfg.weight_decay, progress=print)
+    print(f"online: {len(result.history)} rounds, {result.buffer_size} failures buffered: "
+          f"{result.checkpoint}")
     return 0
 
 

@@ -1,0 +1,187 @@
+"""Online stage of the retrieval module: learn from the policy's own failures.
+
+Each round runs the current retrieval affordance greedily (retrieve at its argmax) on fresh
+piles in the simulator; every executed retrieval becomes a labelled sample and the failures
+go into a hard-example buffer. Training batches then mix ``failures_per_batch`` samples from
+the buffer with ``offline_per_batch`` offline samples (64 + 64 in the paper), so the model
+keeps what the random-strategy data taught it while fixing where it is confidently wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from collections.abc import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .modules import ModuleKind
+
+ONLINE_SEED_BASE = 2_000_000  # online piles never reuse offline (collect) or eval seeds
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineConfig:
+    """Attributes:
+    scene: scene name.
+    rounds: collect-then-train rounds.
+    episodes_per_round: policy episodes per round.
+    steps_per_round: optimiser steps per round.
+    failures_per_batch, offline_per_batch: batch composition.
+    buffer_size: most recent failures kept.
+    garments, resolution: pile size and garment edge length (m) of the online piles.
+    seed: seeds the online piles and the batch sampling.
+    """
+
+    scene: str
+    rounds: int = 5
+    episodes_per_round: int = 4
+    steps_per_round: int = 50
+    failures_per_batch: int = 64
+    offline_per_batch: int = 64
+    buffer_size: int = 10_000
+    garments: int | None = None
+    resolution: float | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("rounds", "episodes_per_round", "steps_per_round", "buffer_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.failures_per_batch < 0 or self.offline_per_batch < 0:
+            raise ValueError("batch composition must be >= 0")
+        if self.failures_per_batch + self.offline_per_batch == 0:
+            raise ValueError("a batch needs failures or offline samples")
+
+
+@dataclasses.dataclass
+class OnlineResult:
+    checkpoint: pathlib.Path
+    history: list[dict]
+    buffer_size: int
+
+
+class HardBuffer:
+    """Most recent failures: points (N,3) float32, supervised index, label 0."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.items: list[tuple[np.ndarray, int, float]] = []
+
+    def add(self, points: np.ndarray, index: int, label: float) -> None:
+        self.items.append((np.asarray(points, np.float32), int(index), float(label)))
+        del self.items[: max(0, len(self.items) - self.capacity)]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def sample(self, k: int, rng: np.random.Generator) -> list[tuple[np.ndarray, int, float]]:
+        return [self.items[i] for i in rng.integers(len(self.items), size=k)]
+
+
+def run_policy_episodes(model, env, pile_seeds, on_sample: Callable) -> list[dict]:
+    """Greedy retrieval episodes; ``on_sample(points, index, label)`` for every retrieval."""
+    stats = []
+    model.eval()
+    for seed in pile_seeds:
+        obs = env.reset(seed=int(seed))
+        retrieved = 0
+        while not env.done:
+            with torch.no_grad():
+                scores = model(torch.as_tensor(obs.points)[None])[0].numpy()
+            index = int(np.argmax(scores))
+            outcome = env.retrieve(obs.points[index])
+            on_sample(obs.points, index, float(outcome.success))
+            retrieved += int(outcome.success)
+            if not env.done:
+                obs = env.observe()
+        stats.append({"pile_seed": int(seed), "retrieved": retrieved})
+    return stats
+
+
+def online_train(
+    model_path: str | pathlib.Path,
+    offline: Dataset,
+    cfg: OnlineConfig,
+    out: str | pathlib.Path,
+    *,
+    lr: float = 8e-4,
+    weight_decay: float = 1e-4,
+    env=None,
+    progress: Callable[[str], None] | None = None,
+) -> OnlineResult:
+    """Fine-tune the retrieval checkpoint at ``model_path`` online; write ``out/online.pt``.
+
+    ``offline`` yields dicts with ``points``, ``index``, ``label`` (a ShardDataset).
+    """
+    from scenes.env import GarmentPileEnv
+
+    model, meta = load_checkpoint(model_path, kind=ModuleKind.RETRIEVAL)
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    env = env or GarmentPileEnv(cfg.scene, garments=cfg.garments, resolution=cfg.resolution)
+    rng = np.random.default_rng(cfg.seed)
+    buffer = HardBuffer(cfg.buffer_size)
+    history: list[dict] = []
+    out = pathlib.Path(out)
+    path = out / "online.pt"
+    step = meta.step
+    seeds = ONLINE_SEED_BASE + cfg.seed * 100_000 + np.arange(cfg.rounds * cfg.episodes_per_round)
+    executed: list[float] = []
+
+    def on_sample(points, index, label):
+        executed.append(label)
+        if label == 0.0:
+            buffer.add(points, index, label)
+
+    for r in range(cfg.rounds):
+        executed.clear()
+        round_seeds = seeds[r * cfg.episodes_per_round : (r + 1) * cfg.episodes_per_round]
+        episodes = run_policy_episodes(model, env, round_seeds, on_sample)
+        model.train()
+        losses = []
+        for _ in range(cfg.steps_per_round):
+            items = buffer.sample(cfg.failures_per_batch, rng) if len(buffer) else []
+            picks = rng.integers(len(offline), size=cfg.offline_per_batch) if len(offline) else []
+            for i in picks:
+                s = offline[int(i)]
+                items.append((np.asarray(s["points"]), int(s["index"]), float(s["label"])))
+            if not items:
+                break
+            points = torch.as_tensor(np.stack([it[0] for it in items]))
+            index = torch.as_tensor([it[1] for it in items]).view(-1, 1)
+            label = torch.as_tensor([it[2] for it in items], dtype=torch.float32)
+            logit = model.logits(points).gather(1, index).squeeze(1)
+            loss = F.binary_cross_entropy_with_logits(logit, label)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            losses.append(loss.item())
+        row = {
+            "round": r + 1, "step": step, "retrievals": len(executed),
+            "success_rate": float(np.mean(executed)) if executed else float("nan"),
+            "retrieved_per_episode": float(np.mean([e["retrieved"] for e in episodes])),
+            "buffer": len(buffer), "loss": float(np.mean(losses)) if losses else float("nan"),
+        }  # fmt: skip
+        history.append(row)
+        save_checkpoint(
+            path,
+            model,
+            model.config,
+            step,
+            meta.epoch,
+            opt.state_dict(),
+            {"online": dataclasses.asdict(cfg)},
+            row,
+            extra={"online_history": history},
+        )
+        if progress:
+            progress(
+                f"online round {r + 1}/{cfg.rounds}: success {row['success_rate']:.2f}, "
+                f"buffer {len(buffer)}, loss {row['loss']:.4f}"
+            )
+    return OnlineResult(path, history, len(buffer))

@@ -1,0 +1,68 @@
+"""Online stage: policy failures feed a hard-example buffer mixed into training batches."""
+
+import numpy as np
+import pytest
+import torch
+
+from affordance.checkpoint import load_checkpoint, save_checkpoint
+from affordance.modules import ModuleKind, RetrievalConfig, build_model
+from affordance.online import HardBuffer, OnlineConfig, online_train
+
+
+def test_hard_buffer_keeps_the_most_recent():
+    buf = HardBuffer(3)
+    for k in range(5):
+        buf.add(np.full((4, 3), k, np.float32), k, 0.0)
+    assert len(buf) == 3 and [it[1] for it in buf.items] == [2, 3, 4]
+    picks = buf.sample(10, np.random.default_rng(0))
+    assert len(picks) == 10 and {p[1] for p in picks} <= {2, 3, 4}
+
+
+def test_online_config_is_validated():
+    with pytest.raises(ValueError, match="rounds"):
+        OnlineConfig(scene="washer", rounds=0)
+    with pytest.raises(ValueError, match="batch needs"):
+        OnlineConfig(scene="washer", failures_per_batch=0, offline_per_batch=0)
+
+
+def test_online_round_trains_on_its_failures(ti_cpu, tmp_path):
+    from scenes.env import GarmentPileEnv
+
+    torch.manual_seed(0)
+    cfg = RetrievalConfig.tiny()
+    model = build_model(ModuleKind.RETRIEVAL, cfg)
+    start = tmp_path / "offline.pt"
+    save_checkpoint(start, model, cfg, step=7, epoch=1)
+    rng = np.random.default_rng(0)
+    offline = [
+        {"points": rng.random((4096, 3)).astype(np.float32), "index": 3, "label": 1.0}
+        for _ in range(4)
+    ]
+    env = GarmentPileEnv(
+        "basket",
+        garments=2,
+        resolution=0.04,
+        categories=("skirt", "underpants", "hat", "top"),
+        step_budget=2,
+    )
+    online = OnlineConfig(
+        scene="basket",
+        rounds=1,
+        episodes_per_round=1,
+        steps_per_round=2,
+        failures_per_batch=4,
+        offline_per_batch=4,
+    )
+    result = online_train(start, offline, online, tmp_path, env=env)
+    row = result.history[0]
+    assert row["retrievals"] >= 1 and row["step"] == 7 + 2
+    failures = round(row["retrievals"] * (1 - row["success_rate"]))
+    assert result.buffer_size == failures
+    reloaded, meta = load_checkpoint(result.checkpoint, kind=ModuleKind.RETRIEVAL)
+    assert meta.step == 9 and meta.extra["online_history"][0]["round"] == 1
+    before, _ = load_checkpoint(start, kind=ModuleKind.RETRIEVAL)
+    changed = any(
+        not torch.equal(a, b)
+        for a, b in zip(before.state_dict().values(), reloaded.state_dict().values())
+    )
+    assert changed  # the optimiser really stepped
