@@ -1,0 +1,325 @@
+"""Policies, the adaptation rule, the evaluation harness and its figures.
+
+The rule and the statistics are tested with fake modules (fixed scores, no simulator); one
+small simulated evaluation (2 garments, 0.04 m edges, untrained tiny models) runs every
+registered policy, and the CLI runs twice from tiny checkpoints to check determinism.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from affordance.checkpoint import save_checkpoint
+from affordance.evaluate import (
+    EVAL_SEED_BASE,
+    EvalConfig,
+    EvalError,
+    Split,
+    eval_pile_seed,
+    evaluate,
+    find_checkpoints,
+    format_table,
+    main,
+    summarise,
+    wilson_interval,
+    write_report,
+)
+from affordance.modules import (
+    AffordanceModel,
+    ModuleKind,
+    build_model,
+    config_class,
+)
+from affordance.policy import (
+    Action,
+    ActionKind,
+    AdaptationTrigger,
+    AffordancePolicy,
+    HeuristicPolicy,
+    HeuristicRule,
+    PointSource,
+    PolicyError,
+    SupportRelationPolicy,
+    choose_free_garment,
+    make_policy,
+    policy_names,
+    policy_spec,
+    support_relation_from_positions,
+)
+from scenes.config import FixtureKind
+
+SMALL = ("skirt", "underpants", "hat", "top")  # compact: coarse piles fit the fixtures
+
+
+# --------------------------------------------------------------------------- fakes
+
+
+class FakeModule(AffordanceModel):
+    """Fixed scores: ``fn(points (N,3) ndarray, pick_index | None) -> (N,) scores``."""
+
+    def __init__(self, kind, fn):
+        nn.Module.__init__(self)  # skip the config check: there is no network
+        self.kind = kind
+        self.fn = fn
+        self.anchor = nn.Parameter(torch.zeros(1))  # gives the policy a device
+        self.calls = 0
+
+    def forward(self, points, pick=None):
+        self.calls += 1
+        idx = None if pick is None else int(pick[0])
+        return torch.as_tensor(self.fn(points[0].numpy(), idx), dtype=torch.float32)[None]
+
+
+class Obs:
+    def __init__(self, points, garment_ids=None):
+        self.points = np.asarray(points, dtype=np.float32)
+        n = len(self.points)
+        self.garment_ids = np.zeros(n, np.int32) if garment_ids is None else garment_ids
+
+
+def cloud(n=50, seed=0):
+    return Obs(np.random.default_rng(seed).uniform(-0.3, 0.3, (n, 3)))
+
+
+def fakes(high_fraction=0.0):
+    """Retrieval: ``high_fraction`` of points at 0.95 (the last one highest), the rest 0.5.
+    Pick: peaks at point 7. Place: peaks at (pick + 3) mod N (depends on the pick)."""
+
+    def retrieval(p, _):
+        s = np.full(len(p), 0.5)
+        k = int(round(high_fraction * len(p)))
+        if k:
+            s[-k:] = 0.95
+            s[-1] = 0.99
+        return s
+
+    def pick(p, _):
+        s = np.zeros(len(p))
+        s[7] = 1.0
+        return s
+
+    def place(p, i):
+        s = np.zeros(len(p))
+        s[(i + 3) % len(p)] = 1.0
+        return s
+
+    return (FakeModule(ModuleKind.RETRIEVAL, retrieval), FakeModule(ModuleKind.PICK, pick),
+            FakeModule(ModuleKind.PLACE, place))
+
+
+# --------------------------------------------------------------------------- pure logic
+
+
+def test_wilson_interval_known_values():
+    # Reference values: Wilson (1927) score interval, z = 1.96 (as scipy's binomtest gives).
+    cases = {(0, 10): (0.0, 0.27753), (10, 10): (0.72247, 1.0), (5, 10): (0.23659, 0.76341),
+             (8, 10): (0.49016, 0.94332)}
+    for (k, n), (lo, hi) in cases.items():
+        got = wilson_interval(k, n)
+        assert got == pytest.approx((lo, hi), abs=1e-3), (k, n)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_action_is_validated_and_frozen():
+    a = Action.retrieve(np.array([0.1, 0.2, 0.3]))
+    assert a.kind is ActionKind.RETRIEVE and a.point == (0.1, 0.2, 0.3)
+    with pytest.raises(AttributeError):
+        a.point = (0, 0, 0)
+    with pytest.raises(ValueError, match="finite"):
+        Action.retrieve([0.0, np.nan, 0.0])
+    with pytest.raises(ValueError, match="pick and place"):
+        Action(ActionKind.PICK_PLACE, pick=(0, 0, 0))
+    assert Action.pick_place((0, 0, 0), (1, 1, 1)).to_dict()["place"] == [1.0, 1.0, 1.0]
+
+
+def test_adaptation_stops_after_max_rounds_and_counts_per_retrieval():
+    r, pk, pl = fakes(high_fraction=0.0)  # P_high = 0 < 0.1: always wants to adapt
+    policy = AffordancePolicy(r, pk, pl)
+    obs = cloud()
+    kinds = [policy.act(obs) for _ in range(5)]
+    assert [a.kind for a in kinds] == [ActionKind.PICK_PLACE] * 3 + [ActionKind.RETRIEVE,
+                                                                     ActionKind.PICK_PLACE]
+    assert [a.rounds for a in kinds] == [1, 2, 3, 3, 1]  # the count resets after a retrieval
+    first = kinds[0]
+    assert first.pick == tuple(obs.points[7].astype(float))  # argmax of the pick module
+    assert first.place == tuple(obs.points[10].astype(float))  # argmax of place | that pick
+    policy.reset()
+    assert policy.act(obs).rounds == 1
+
+
+def test_adaptation_skipped_when_p_high_is_high():
+    r, pk, pl = fakes(high_fraction=0.2)  # P_high = 0.2 >= 0.1
+    policy = AffordancePolicy(r, pk, pl)
+    obs = cloud()
+    a = policy.act(obs)
+    assert a.kind is ActionKind.RETRIEVE and a.rounds == 0
+    assert a.point == tuple(obs.points[-1].astype(float))  # argmax of the retrieval map
+    assert a.p_high == pytest.approx(0.2)
+    assert pk.calls == 0 and pl.calls == 0  # the adaptation modules were not even run
+
+
+def test_ablations_and_random_adaptation():
+    obs = cloud()
+    r, pk, pl = fakes(high_fraction=0.5)
+    always = AffordancePolicy(r, None, None, trigger=AdaptationTrigger.ALWAYS,
+                              pick_source=PointSource.RANDOM, place_source=PointSource.RANDOM,
+                              rng=np.random.default_rng(0))
+    kinds = [always.act(obs).kind for _ in range(4)]  # 3 rounds even though P_high is high
+    assert kinds == [ActionKind.PICK_PLACE] * 3 + [ActionKind.RETRIEVE]
+    r, pk, pl = fakes(high_fraction=0.0)
+    a1 = AffordancePolicy(r, None, pl, pick_source=PointSource.RANDOM,
+                          rng=np.random.default_rng(5)).act(obs)
+    a2 = AffordancePolicy(r, None, pl, pick_source=PointSource.RANDOM,
+                          rng=np.random.default_rng(5)).act(obs)
+    assert a1 == a2  # explicit seeds: same generator, same random pick
+    i = int(np.flatnonzero((obs.points == np.array(a1.pick, np.float32)).all(1))[0])
+    assert a1.place == tuple(obs.points[(i + 3) % len(obs.points)].astype(float))
+    with pytest.raises(PolicyError, match="rng"):
+        AffordancePolicy(r, None, pl, pick_source=PointSource.RANDOM)
+    no_adapt = AffordancePolicy(r, max_rounds=0)
+    assert no_adapt.act(obs).kind is ActionKind.RETRIEVE
+
+
+def test_registry_errors_are_one_line():
+    with pytest.raises(PolicyError, match="valid: full, no-adaptation") as e:
+        make_policy("magic")
+    assert "\n" not in str(e.value)
+    with pytest.raises(PolicyError, match="needs online module.*pick, place"):
+        make_policy("full", retrieval=fakes()[0])
+    with pytest.raises(PolicyError, match="needs scene"):
+        make_policy("heuristic")
+    assert policy_spec("where2act").stage.value == "offline"
+    assert {"full", "no-adaptation", "no-pick", "no-place", "random-adaptation", "random",
+            "heuristic", "support", "where2act", "offline"} <= set(policy_names())
+
+
+def test_heuristic_and_support_baselines():
+    pts = np.array([[0.0, 0, 0.1], [-0.5, 0, 0.2], [0.3, 0, 0.9]], np.float32)
+    assert HeuristicRule.for_fixture(FixtureKind.WASHER) is HeuristicRule.NEAREST_DOOR
+    assert HeuristicPolicy(HeuristicRule.HIGHEST).act(Obs(pts)).point[2] == pytest.approx(0.9)
+    washer = make_policy("heuristic", scene="washer")
+    assert washer.act(Obs(pts)).point[0] == pytest.approx(-0.5)  # smallest x: the door
+
+    # Two sheets: garment 1 lies 1 cm above garment 0, so only garment 1 is free.
+    g = np.stack(np.meshgrid(np.linspace(0, 0.2, 11), np.linspace(0, 0.2, 11)), -1).reshape(-1, 2)
+    lower = np.c_[g, np.zeros(len(g))]
+    upper = np.c_[g, np.full(len(g), 0.01)]
+    rel = support_relation_from_positions({0: lower, 1: upper})
+    assert rel == {0: {1}, 1: set()}
+    ids = np.r_[np.zeros(30, np.int32), np.ones(10, np.int32)]
+    assert choose_free_garment(rel, ids) == 1
+    assert choose_free_garment({0: set(), 1: set()}, ids) == 0  # tie: the most visible
+    obs_pts = np.r_[lower[:30], upper[:10]]
+    policy = SupportRelationPolicy(lambda: rel)
+    point = np.array(policy.act(Obs(obs_pts, ids)).point)
+    mine = obs_pts[ids == 1]
+    centre = mine[np.argmin(np.linalg.norm(mine - mine.mean(0), axis=1))]
+    assert np.allclose(point, centre)
+    with pytest.raises(PolicyError, match="bind"):
+        SupportRelationPolicy().act(Obs(obs_pts, ids))
+
+
+def test_pile_seeds_are_disjoint_from_training_and_each_other():
+    held = {eval_pile_seed(s, i) for s in (0, 7) for i in range(1000)}
+    novel = {eval_pile_seed(s, i, Split.NOVEL_SHAPES) for s in (0, 7) for i in range(1000)}
+    assert min(held) >= EVAL_SEED_BASE and not held & novel
+    assert max(novel) < 3 * EVAL_SEED_BASE
+    with pytest.raises(EvalError):
+        eval_pile_seed(1000, 0)
+    cfg = EvalConfig(scenes=("all",), policies=("random",), held_out_category="Scarf")
+    assert cfg.scenes == ("washer", "sofa", "basket")
+    assert cfg.env_categories == ("scarf",) and cfg.split is Split.HELD_OUT_CATEGORY
+    with pytest.raises(EvalError, match="valid"):
+        EvalConfig(policies=("nope",))
+
+
+def test_missing_checkpoints_one_line(tmp_path, capsys):
+    with pytest.raises(EvalError, match="need --checkpoints"):
+        find_checkpoints(None, ("sofa",), ("full",))
+    with pytest.raises(EvalError, match=r"sofa/online/pick\.pt") as e:
+        find_checkpoints(tmp_path, ("sofa",), ("full", "random"))
+    assert "\n" not in str(e.value)
+    assert main(["--scene", "sofa", "--policy", "where2act", "--checkpoints", str(tmp_path),
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "offline/retrieval.pt" in err
+
+
+def test_summary_counts_retrievals():
+    eps = [{"steps": [{"kind": "pick_place", "success": True, "reason": "success",
+                       "rounds": 1},
+                      {"kind": "retrieve", "success": True, "reason": "success", "rounds": 1},
+                      {"kind": "retrieve", "success": False, "reason": "others_dragged_out",
+                       "rounds": 0}], "retrieved": 1, "end": "retrieval_failed"}]
+    s = summarise(eps)
+    assert (s["successes"], s["retrievals"], s["adaptations"]) == (1, 2, 1)
+    assert s["failure_reasons"] == {"others_dragged_out": 1}
+    assert s["ci95"] == pytest.approx(wilson_interval(1, 2), abs=1e-6)
+
+
+# --------------------------------------------------------------------------- simulated
+
+
+def _tiny_models(seed=0):
+    torch.manual_seed(seed)
+    return {k: build_model(k, config_class(k).tiny()) for k in ModuleKind}
+
+
+def _small(policies, **kw):
+    return EvalConfig(scenes=("sofa",), policies=tuple(policies), episodes=1, seed=0,
+                      garments=2, resolution=0.04, categories=SMALL, num_points=1024, **kw)
+
+
+def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
+    models = _tiny_models()
+
+    def factory(scene, name, rng):
+        kw = {k.value: models[k] for k in policy_spec(name).modules}
+        return make_policy(name, rng=rng, scene=scene, **kw)
+
+    # rounds-1/2 are the full policy with another cap (covered by the rule tests).
+    names = [n for n in policy_names() if n not in ("rounds-1", "rounds-2")]
+    cfg = _small(names, step_budget=3, figures=True, out=str(tmp_path))
+    report = evaluate(cfg, factory)
+    res = report.results["sofa"]
+    assert list(res) == names
+    for name, s in res.items():
+        steps = s["episodes"][0]["steps"]
+        assert 1 <= len(steps) <= 3, name
+        assert s["retrievals"] >= (1 if steps[-1]["kind"] == "retrieve" else 0)
+        assert 0.0 <= s["ci95"][0] <= s["ci95"][1] <= 1.0
+    # Same pile for every policy: the first observation is shared, so the deterministic
+    # heuristic and support baselines see the same garments.
+    assert {e["pile_seed"] for s in res.values() for e in s["episodes"]} == {cfg.pile_seeds()[0]}
+    paths = write_report(report, tmp_path)
+    assert paths["json"].is_file() and paths["markdown"].is_file()
+    assert paths["figure:success"].is_file() and paths["figure:heatmap:sofa"].is_file()
+    assert paths["figure:rounds"].is_file()  # rounds-0 / rounds-3 (and full) are present
+    assert "| sofa | full |" in paths["markdown"].read_text()
+    assert "success [95% CI]" in format_table(report)
+
+
+def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
+    models = _tiny_models(seed=1)
+    for stage, kinds in (("online", ModuleKind), ("offline", (ModuleKind.RETRIEVAL,))):
+        for k in kinds:
+            m = models[k]
+            save_checkpoint(tmp_path / "ck" / "sofa" / stage / k.value / "best.pt", m,
+                            m.config, 0, 0)
+    args = ["--scene", "sofa", "--policy", "no-pick", "where2act", "--episodes", "1",
+            "--seed", "3", "--checkpoints", str(tmp_path / "ck"), "--garments", "2",
+            "--resolution", "0.04", "--categories", *SMALL, "--num-points", "1024",
+            "--step-budget", "3", "--quiet"]
+    outs = []
+    for run in ("a", "b"):
+        assert main([*args, "--out", str(tmp_path / run)]) == 0
+        outs.append(json.loads((tmp_path / run / "results.json").read_text()))
+    a, b = ({k: v for k, v in o.items() if k != "timing"} for o in outs)
+    assert a == b
+    assert a["seeds"]["pile_seeds"] == [EVAL_SEED_BASE + 3000]
+    assert set(a["results"]["sofa"]) == {"no-pick", "where2act"}
