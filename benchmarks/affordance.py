@@ -9,6 +9,12 @@ a CPU); the place module (two encoders) is timed the same way. Training throughp
 samples/s of full Adam steps (forward, BCE, backward, step) at ``--train-batch``.
 On a shared machine pass ``--threads 1`` for stable numbers: OpenMP threads that lose their
 core to another process stall every parallel region.
+
+``--collect`` adds the data-collection rate: ``affordance.collect`` on a small config
+(``--collect-piles`` 2-garment piles at 4 cm resolution, 1024-point clouds, 3 retrievals and
+1 pick-and-place per pile) with 1 worker (in this process) and with 2 spawned workers, in
+the same run; attempts/s counts executed actions over the whole wall time (pile builds and
+worker start-up included), and the scaling ratio is the 2-worker rate over the 1-worker one.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import json
 import pathlib
 import statistics
 import sys
+import tempfile
 import time
 
 import torch
@@ -103,6 +110,26 @@ def run(args: argparse.Namespace) -> dict:
     return res
 
 
+def run_collect(args: argparse.Namespace) -> dict:
+    """Collection attempts/s with 1 and 2 workers on the same small config."""
+    from affordance.collect import CollectConfig, collect
+
+    res: dict = {"collect_scene": args.collect_scene, "collect_piles": args.collect_piles}
+    with tempfile.TemporaryDirectory(prefix="collect-bench-") as tmp:
+        for w in (1, 2):
+            cfg = CollectConfig(scene=args.collect_scene, out=f"{tmp}/w{w}",
+                                piles=args.collect_piles, retrievals_per_pile=3,
+                                pick_place_per_pile=1, workers=w, garments=2,
+                                resolution=0.04, num_points=1024, progress=False)
+            st = collect(cfg)
+            res[f"collect_attempts_per_s_{w}"] = st.attempts_per_s
+            res[f"collect_attempts_{w}"] = st.attempts
+            res[f"collect_wall_s_{w}"] = st.wall_time
+    r1 = res["collect_attempts_per_s_1"]
+    res["collect_scaling"] = res["collect_attempts_per_s_2"] / r1 if r1 else float("nan")
+    return res
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -114,10 +141,19 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3, help="untimed runs first")
     p.add_argument("--train-batch", type=int, default=16)
     p.add_argument("--train-steps", type=int, default=3, help="timed Adam steps (0: skip)")
+    p.add_argument("--collect", action="store_true",
+                   help="also time data collection with 1 and 2 workers (minutes)")
+    p.add_argument("--collect-scene", default="washer", help="scene of --collect")
+    p.add_argument("--collect-piles", type=int, default=4,
+                   help="piles per --collect run (default %(default)s)")
     args = p.parse_args(argv)
     if args.points < 512 or args.runs < 1:
         p.error("need --points >= 512 (the first SA level's centres) and --runs >= 1")
+    if args.collect_piles < 2:
+        p.error("need --collect-piles >= 2 (two workers)")
     res = run(args)
+    if args.collect:
+        res.update(run_collect(args))
     if args.json:
         print(json.dumps(res))
         return 0
@@ -131,6 +167,14 @@ def main(argv=None) -> int:
     if "train_samples_per_s" in res:
         print(f"  training: {res['train_samples_per_s']:.1f} samples/s at batch "
               f"{res['train_batch']} ({res['train_step_s_median']:.2f} s/step)")
+    if "collect_scaling" in res:
+        print(f"collection, {res['collect_scene']}, {res['collect_piles']} piles of 2 garments "
+              f"(3 retrievals + 1 pick-and-place each):")
+        for w in (1, 2):
+            rate, n = res[f"collect_attempts_per_s_{w}"], res[f"collect_attempts_{w}"]
+            print(f"  {w} worker{'s' if w > 1 else ''}: {rate:.3f} attempts/s ({n} attempts in "
+                  f"{res[f'collect_wall_s_{w}']:.1f} s)")
+        print(f"  scaling (2-worker rate / 1-worker rate): {res['collect_scaling']:.2f}x")
     return 0
 
 

@@ -1,0 +1,684 @@
+"""Offline data collection by the paper's random strategy, in parallel and resumable.
+
+CLI::
+
+    python -m affordance.collect --scene washer|sofa|basket --out DIR --piles P
+        [--retrievals-per-pile R] [--pick-place-per-pile Q] [--workers W]
+        [--backend local|ray] [--address ADDR] [--seed S] [--garments K] [--resolution M]
+
+For pile ``i`` of ``P`` the pile seed is :func:`pile_seed` ``(seed, i)``. The pile is built
+(``env.reset``), observed and snapshotted; then ``R`` random visible points are each tried
+as a retrieval and ``Q`` random (pick, place) pairs of cloud points as pick-and-place, every
+action from that same snapshot (restored first). The samples of one pile are thus dense
+counterfactual labels of one identical state. Retrieval samples are labelled by the
+outcome; pick-and-place samples keep the cloud after the action (``points_after``) and are
+written unlabelled (255): their margin-rule label needs a trained retrieval model.
+
+Output::
+
+    DIR/retrieval/   manifest.json + shards (affordance.data format, retrieval samples)
+    DIR/adaptation/  the same for pick-and-place samples (only with Q > 0)
+    DIR/skipped.json piles that gave no samples of a kind (pile never settled, every
+                     action diverged), so that a resumed run does not redo them
+
+Parallelism: the unit of work is one pile. Workers (``--workers`` spawn-context processes,
+or Ray tasks with ``--backend ray``) each hold one Taichi runtime and return the samples;
+this process is the only writer and writes each finished pile as one shard per kind
+(atomically, by :class:`~affordance.data.ShardWriter`). A pile is therefore on disk
+entirely or not at all, and resuming (rerun the same command) skips the piles in the
+manifests: an interrupted run loses at most the piles in flight and never duplicates a
+sample. Every random draw is seeded by the pile, so the samples do not depend on the number
+of workers, the backend, or the order in which piles finish.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import enum
+import json
+import multiprocessing
+import os
+import pathlib
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from .data import (
+    MANIFEST,
+    AdaptationSample,
+    DataError,
+    RetrievalSample,
+    SampleKind,
+    ShardWriter,
+    read_manifest,
+)
+
+__all__ = [
+    "Backend",
+    "CollectConfig",
+    "CollectError",
+    "CollectStats",
+    "PileJob",
+    "PileResult",
+    "pile_seed",
+    "action_rng",
+    "sample_retrieval_indices",
+    "sample_pick_place_indices",
+    "collect_pile",
+    "plan",
+    "collect",
+    "main",
+]
+
+SKIPPED = "skipped.json"
+SKIPPED_FORMAT = "taichi-garment-collect-skipped"
+RAY_HINT = 'the ray backend needs Ray: pip install "taichi-garment[ray]"'
+# ShardWriter's own size trigger is disabled (shards are cut per pile, see _Sink.write).
+_NO_AUTO_FLUSH = 1 << 40
+# Separate random streams per action kind: redoing only the pick-and-place samples of a
+# pile (its retrieval shard made it to disk, its adaptation shard did not) draws the same
+# pairs as a run that did both.
+_STREAM = {SampleKind.RETRIEVAL: 1, SampleKind.ADAPTATION: 2}
+
+
+class CollectError(ValueError):
+    """Unusable collection input (unknown scene, bad sizes, a dataset of other settings)."""
+
+
+class Backend(enum.Enum):
+    LOCAL = "local"  # spawn-context processes on this machine (or this process, W = 1)
+    RAY = "ray"  # Ray tasks, on a local instance or the cluster at --address
+
+
+def _scene_names() -> tuple[str, ...]:
+    from scenes.config import scene_names
+
+    return scene_names()
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """One collection run. ``workers`` None: every core (local) or every Ray CPU (ray).
+    ``max_piles`` stops after that many new piles (a bounded session; rerun to go on)."""
+
+    scene: str
+    out: str
+    piles: int
+    retrievals_per_pile: int = 10
+    pick_place_per_pile: int = 0
+    workers: int | None = 1
+    backend: Backend = Backend.LOCAL
+    address: str | None = None
+    seed: int = 0
+    garments: int | None = None
+    resolution: float | None = None
+    categories: tuple[str, ...] | None = None
+    num_points: int = 4096
+    arch: str = "cpu"
+    threads_per_worker: int | None = None  # None: cores / workers
+    max_piles: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "backend", Backend(self.backend))
+        names = _scene_names()
+        if self.scene not in names:
+            raise CollectError(f"unknown scene {self.scene!r}; valid scenes: {', '.join(names)}")
+        if not self.out:
+            raise CollectError("no output directory given")
+        if self.piles < 1:
+            raise CollectError(f"--piles must be >= 1, got {self.piles}")
+        if self.retrievals_per_pile < 0 or self.pick_place_per_pile < 0:
+            raise CollectError("actions per pile must be >= 0")
+        if self.retrievals_per_pile + self.pick_place_per_pile == 0:
+            raise CollectError("nothing to collect: give --retrievals-per-pile or "
+                               "--pick-place-per-pile > 0")
+        if self.workers is not None and self.workers < 1:
+            raise CollectError(f"--workers must be >= 1, got {self.workers}")
+        if self.address is not None and self.backend is not Backend.RAY:
+            raise CollectError("--address is for --backend ray")
+        if self.seed < 0:
+            raise CollectError(f"--seed must be >= 0, got {self.seed}")
+        if self.garments is not None and not 1 <= self.garments <= 9:
+            raise CollectError(f"--garments must be in [1, 9], got {self.garments}")
+        if self.resolution is not None and not 0.005 <= self.resolution <= 0.2:
+            raise CollectError(f"--resolution must be in [0.005, 0.2] m, got {self.resolution}")
+        if self.categories is not None:
+            from taichi_garment.garments import GarmentCategory
+
+            cats = tuple(str(c) for c in self.categories)
+            try:
+                set_(self, "categories", tuple(GarmentCategory.parse(c).value for c in cats))
+            except ValueError:
+                valid = ", ".join(c.value for c in GarmentCategory)
+                raise CollectError(f"unknown category in {cats}; valid: {valid}") from None
+        if self.num_points < 16:
+            raise CollectError(f"--num-points must be >= 16, got {self.num_points}")
+        if self.threads_per_worker is not None and self.threads_per_worker < 1:
+            raise CollectError("--threads-per-worker must be >= 1")
+        if self.max_piles is not None and self.max_piles < 1:
+            raise CollectError(f"--max-piles must be >= 1, got {self.max_piles}")
+
+    @property
+    def kinds(self) -> tuple[SampleKind, ...]:
+        return tuple(k for k, n in ((SampleKind.RETRIEVAL, self.retrievals_per_pile),
+                                    (SampleKind.ADAPTATION, self.pick_place_per_pile)) if n)
+
+    def sample_settings(self) -> dict[str, Any]:
+        """What determines the samples of a pile (a resumed run must match them)."""
+        return {"seed": self.seed, "garments": self.garments, "resolution": self.resolution,
+                "categories": list(self.categories) if self.categories else None,
+                "num_points": self.num_points,
+                "retrievals_per_pile": self.retrievals_per_pile,
+                "pick_place_per_pile": self.pick_place_per_pile}
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+def pile_seed(seed: int, index: int) -> int:
+    """The seed of pile ``index`` of a run seeded ``seed``: a hash of both (63-bit), so
+    runs of different seeds draw unrelated piles (no ``seed + index`` overlaps)."""
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index must be >= 0, got {seed}, {index}")
+    state = np.random.SeedSequence([int(seed), int(index)]).generate_state(1, np.uint64)
+    return int(state[0] >> np.uint64(1))
+
+
+def action_rng(pile: int, kind: SampleKind) -> np.random.Generator:
+    """The generator of pile ``pile``'s ``kind`` actions (independent of everything else)."""
+    return np.random.default_rng([int(pile), _STREAM[SampleKind(kind)]])
+
+
+def _visible(points: np.ndarray) -> np.ndarray:
+    """Indices of the distinct points of a cloud: a padded observation repeats points, and
+    a repeated one would be drawn more often than the others."""
+    _, first = np.unique(np.asarray(points), axis=0, return_index=True)
+    return np.sort(first)
+
+
+def sample_retrieval_indices(points: np.ndarray, n: int, rng: np.random.Generator
+                             ) -> np.ndarray:
+    """``n`` cloud indices of distinct visible points (without replacement while there are
+    enough; with replacement past that)."""
+    cand = _visible(points)
+    if len(cand) == 0 or n <= 0:
+        return np.zeros(0, dtype=np.int64)
+    return rng.choice(cand, size=n, replace=n > len(cand)).astype(np.int64)
+
+
+def sample_pick_place_indices(points: np.ndarray, n: int, rng: np.random.Generator
+                              ) -> np.ndarray:
+    """``(n, 2)`` (pick, place) cloud indices, two different visible points each."""
+    cand = _visible(points)
+    if len(cand) < 2 or n <= 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    pick = rng.choice(cand, size=n)
+    # Place: uniform over the other candidates (shift by 1..len-1 positions).
+    pos = np.searchsorted(cand, pick)
+    place = cand[(pos + rng.integers(1, len(cand), size=n)) % len(cand)]
+    return np.stack([pick, place], axis=1).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- one pile
+
+
+@dataclasses.dataclass(frozen=True)
+class PileJob:
+    """Everything a worker needs for one pile (plain data: it crosses process bounds)."""
+
+    scene: str
+    index: int
+    pile_seed: int
+    retrievals: int
+    pick_places: int
+    garments: int | None
+    resolution: float | None
+    categories: tuple[str, ...] | None
+    num_points: int
+    arch: str = "cpu"
+    threads: int | None = None
+
+
+@dataclasses.dataclass
+class PileResult:
+    job: PileJob
+    retrieval: list[RetrievalSample]
+    adaptation: list[AdaptationSample]
+    reasons: dict[str, int]  # retrieval outcome reasons ("success" included)
+    dropped: dict[str, int]  # actions not written, by why ("diverged", "empty_after")
+    skipped: str = ""  # why the pile gave nothing ("" if it was built)
+    wall_time: float = 0.0
+
+    @property
+    def attempts(self) -> int:
+        return len(self.retrieval) + len(self.adaptation) + sum(self.dropped.values())
+
+    @property
+    def successes(self) -> int:
+        return sum(s.label for s in self.retrieval)
+
+
+_ENVS: dict[tuple, Any] = {}  # one env per settings, per worker process
+
+
+def _init_runtime(arch: str, threads: int | None) -> None:
+    import taichi_garment as tg
+
+    tg.ensure_init(arch, num_threads=threads)
+
+
+def _init_pool_worker(arch: str, threads: int | None) -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: let the parent alone handle it (it stops the
+    # pool), instead of every worker dying with its own traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_runtime(arch, threads)
+
+
+def _env_for(job: PileJob):
+    from scenes.env import GarmentPileEnv
+
+    key = (job.scene, job.garments, job.resolution, job.categories, job.num_points)
+    if key not in _ENVS:
+        _init_runtime(job.arch, job.threads)
+        _ENVS[key] = GarmentPileEnv(job.scene, garments=job.garments,
+                                    resolution=job.resolution, categories=job.categories,
+                                    arch=job.arch, num_points=job.num_points)
+    return _ENVS[key]
+
+
+def collect_pile(job: PileJob) -> PileResult:
+    """Build pile ``job.pile_seed`` and try its random actions, each from one snapshot."""
+    from scenes.env import OutcomeReason
+    from scenes.pile import PileError
+
+    start = time.perf_counter()
+    env = _env_for(job)
+    res = PileResult(job, [], [], {}, {})
+    try:
+        obs = env.reset(seed=job.pile_seed)
+    except PileError as e:
+        res.skipped = f"pile: {e}"
+        res.wall_time = time.perf_counter() - start
+        return res
+    pts = np.asarray(obs.points, dtype=np.float32)
+    if len(_visible(pts)) < 2:
+        res.skipped = "no visible garment points"
+        res.wall_time = time.perf_counter() - start
+        return res
+    common = dict(points=pts, garment_ids=obs.garment_ids, categories=obs.categories,
+                  scene=job.scene, pile_seed=job.pile_seed)
+    snap = env.snapshot()
+    reasons: collections.Counter = collections.Counter()
+    dropped: collections.Counter = collections.Counter()
+    idx = sample_retrieval_indices(pts, job.retrievals, action_rng(job.pile_seed,
+                                                                    SampleKind.RETRIEVAL))
+    for i in idx:
+        env.restore(snap)
+        out = env.retrieve(pts[i])
+        if out.reason is OutcomeReason.DIVERGED:
+            dropped["diverged"] += 1  # a simulator failure says nothing about the point
+            continue
+        reasons[out.reason.value] += 1
+        res.retrieval.append(RetrievalSample(
+            **common, action_point=pts[i], action_index=int(i), label=int(out.success),
+            reason="" if out.success else out.reason.value))
+    pairs = sample_pick_place_indices(pts, job.pick_places,
+                                      action_rng(job.pile_seed, SampleKind.ADAPTATION))
+    for i, j in pairs:
+        env.restore(snap)
+        out = env.pick_place(pts[i], pts[j])
+        if out.reason is OutcomeReason.DIVERGED:
+            dropped["diverged"] += 1
+            continue
+        after = np.asarray(env.observe().points, dtype=np.float32)
+        if after.shape != pts.shape or not np.isfinite(after).all():
+            dropped["empty_after"] += 1  # nothing left in view to score afterwards
+            continue
+        res.adaptation.append(AdaptationSample(
+            **common, pick_point=pts[i], place_point=pts[j], pick_index=int(i),
+            place_index=int(j), points_after=after,
+            reason="" if out.success else out.reason.value))
+    res.reasons, res.dropped = dict(reasons), dict(dropped)
+    res.wall_time = time.perf_counter() - start
+    return res
+
+
+# --------------------------------------------------------------------------- backends
+
+
+def _run_in_process(jobs: Sequence[PileJob]) -> Iterator[PileResult]:
+    for job in jobs:
+        yield collect_pile(job)
+
+
+def _run_pool(jobs: Sequence[PileJob], workers: int) -> Iterator[PileResult]:
+    ctx = multiprocessing.get_context("spawn")  # fork would copy a live Taichi runtime
+    pool = ctx.Pool(min(workers, len(jobs)), initializer=_init_pool_worker,
+                    initargs=(jobs[0].arch, jobs[0].threads))
+    try:
+        # chunksize 1: a worker holds one pile at a time, so an interruption loses at most
+        # one pile per worker.
+        yield from pool.imap_unordered(collect_pile, jobs, chunksize=1)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _ray_init(address: str | None):
+    try:
+        import ray
+    except ImportError:
+        raise CollectError(RAY_HINT) from None
+    if not ray.is_initialized():  # a caller may have started (or joined) one already
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        except Exception as e:  # Ray raises many types (ConnectionError, ValueError, ...)
+            where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+            raise CollectError(f"could not start or join {where}: {e}") from None
+    return ray
+
+
+def _run_ray(jobs: Sequence[PileJob], workers: int, address: str | None
+             ) -> Iterator[PileResult]:
+    ray = _ray_init(address)
+    task = ray.remote(num_cpus=1, max_retries=0)(collect_pile)
+    todo, running = list(jobs), []
+    try:
+        while todo or running:
+            # At most ``workers`` in flight: piles finish, and are written, in step.
+            while todo and len(running) < workers:
+                running.append(task.remote(todo.pop(0)))
+            done, running = ray.wait(running, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        for ref in running:
+            ray.cancel(ref, force=True)
+
+
+def _ray_cpus(address: str | None) -> int:
+    ray = _ray_init(address)
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@dataclasses.dataclass
+class CollectStats:
+    """What a run did. ``attempts`` counts executed actions (retrieval and pick-place)."""
+
+    out: pathlib.Path
+    piles_total: int
+    piles_already_done: int = 0
+    piles_done: int = 0
+    piles_skipped: int = 0
+    attempts: int = 0
+    retrievals: int = 0
+    successes: int = 0
+    pick_places: int = 0
+    reasons: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    dropped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    wall_time: float = 0.0
+    stopped_early: bool = False
+
+    @property
+    def attempts_per_s(self) -> float:
+        return self.attempts / self.wall_time if self.wall_time > 0 else 0.0
+
+    @property
+    def success_ratio(self) -> float:
+        return self.successes / self.retrievals if self.retrievals else float("nan")
+
+    def summary(self) -> str:
+        ratio = f"{self.success_ratio:.1%}" if self.retrievals else "n/a"
+        return (f"{self.piles_done} piles collected ({self.piles_skipped} gave no samples, "
+                f"{self.piles_already_done} already on disk) into {self.out}: "
+                f"{self.retrievals} retrievals ({self.successes} successes, {ratio}), "
+                f"{self.pick_places} pick-and-places, "
+                f"{self.attempts} attempts in {self.wall_time:.1f} s "
+                f"({self.attempts_per_s:.2f} attempts/s)")
+
+
+class _Sink:
+    """The only writer: one ShardWriter per sample kind plus the skipped-piles record."""
+
+    def __init__(self, cfg: CollectConfig) -> None:
+        self.cfg = cfg
+        self.root = pathlib.Path(cfg.out)
+        if self.root.exists() and not self.root.is_dir():
+            raise CollectError(f"{self.root}: exists and is not a directory")
+        self.root.mkdir(parents=True, exist_ok=True)
+        settings = cfg.sample_settings()
+        self.writers: dict[SampleKind, ShardWriter] = {}
+        for kind in cfg.kinds:
+            d = self.root / kind.value
+            meta = read_manifest(d).get("meta", {}) if (d / MANIFEST).is_file() else {}
+            old = meta.get("collect", {}).get(cfg.scene)
+            if old is not None and old != settings:
+                diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+                raise CollectError(
+                    f"{d} holds {cfg.scene} piles collected with other settings "
+                    f"(old, new: {diff}); resume with the same ones or use another --out")
+            collect_meta = {**meta.get("collect", {}), cfg.scene: settings}
+            self.writers[kind] = ShardWriter(
+                d, kind, shard_size=_NO_AUTO_FLUSH, num_points=cfg.num_points,
+                meta={"collector": "affordance.collect", "collect": collect_meta})
+        self.skipped = self._read_skipped()
+
+    def _read_skipped(self) -> list[dict[str, Any]]:
+        path = self.root / SKIPPED
+        if not path.is_file():
+            return []
+        try:
+            d = json.loads(path.read_text())
+            if d.get("format") != SKIPPED_FORMAT:
+                raise ValueError("not a skipped-piles record")
+            return [dict(scene=str(p["scene"]), pile_seed=int(p["pile_seed"]),
+                         kind=str(p["kind"]), reason=str(p["reason"])) for p in d["piles"]]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise CollectError(f"{path}: unreadable ({e}); delete it to redo those piles"
+                               ) from None
+
+    def done(self, kind: SampleKind) -> set[tuple[str, int]]:
+        return self.writers[kind].completed_piles() | {
+            (p["scene"], p["pile_seed"]) for p in self.skipped if p["kind"] == kind.value}
+
+    def write(self, res: PileResult) -> None:
+        job = res.job
+        wrote_skip = False
+        for kind, samples, asked in ((SampleKind.RETRIEVAL, res.retrieval, job.retrievals),
+                                     (SampleKind.ADAPTATION, res.adaptation,
+                                      job.pick_places)):
+            if not asked:
+                continue  # this kind of the pile was on disk already
+            if samples:
+                # One shard per pile and kind: a pile is never split over shards, so
+                # completed_piles() is exact and a pile is on disk whole or not at all.
+                self.writers[kind].extend(samples)
+                self.writers[kind].flush()
+            else:
+                why = res.skipped or ", ".join(f"{k} {v}" for k, v in res.dropped.items())
+                self.skipped.append(dict(scene=job.scene, pile_seed=job.pile_seed,
+                                         kind=kind.value, reason=why or "no samples"))
+                wrote_skip = True
+        if wrote_skip:
+            text = json.dumps({"format": SKIPPED_FORMAT, "piles": self.skipped}, indent=1)
+            _atomic_write_text(self.root / SKIPPED, text)
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.close()
+
+
+def plan(cfg: CollectConfig, sink: _Sink | None = None) -> tuple[list[PileJob], int]:
+    """The jobs still to do (each asks only for the kinds not on disk) and how many piles
+    are complete already."""
+    done = {k: sink.done(k) for k in cfg.kinds} if sink else {k: set() for k in cfg.kinds}
+    jobs, already = [], 0
+    for i in range(cfg.piles):
+        s = pile_seed(cfg.seed, i)
+        need = {k for k in cfg.kinds if (cfg.scene, s) not in done[k]}
+        if not need:
+            already += 1
+            continue
+        jobs.append(PileJob(
+            scene=cfg.scene, index=i, pile_seed=s,
+            retrievals=cfg.retrievals_per_pile if SampleKind.RETRIEVAL in need else 0,
+            pick_places=cfg.pick_place_per_pile if SampleKind.ADAPTATION in need else 0,
+            garments=cfg.garments, resolution=cfg.resolution, categories=cfg.categories,
+            num_points=cfg.num_points, arch=cfg.arch))
+    return jobs, already
+
+
+def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = None
+            ) -> CollectStats:
+    """Run (or resume) a collection; returns its :class:`CollectStats`. ``on_pile`` is called
+    after each pile is on disk."""
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    sink = _Sink(cfg)
+    jobs, already = plan(cfg, sink)
+    stats = CollectStats(pathlib.Path(cfg.out), cfg.piles, piles_already_done=already)
+    if cfg.max_piles is not None and len(jobs) > cfg.max_piles:
+        jobs, stats.stopped_early = jobs[:cfg.max_piles], True
+    if not jobs:
+        sink.close()
+        return stats
+    cores = os.cpu_count() or 1
+    if cfg.backend is Backend.RAY:
+        workers = cfg.workers or _ray_cpus(cfg.address)
+        threads = cfg.threads_per_worker or 1  # a Ray task holds one CPU
+    else:
+        workers = cfg.workers or cores
+        threads = cfg.threads_per_worker or max(1, cores // workers)
+    jobs = [dataclasses.replace(j, threads=threads) for j in jobs]
+    if cfg.backend is Backend.RAY:
+        results = _run_ray(jobs, workers, cfg.address)
+    elif workers == 1:
+        results = _run_in_process(jobs)  # no process to spawn for one worker
+    else:
+        results = _run_pool(jobs, workers)
+    bar = tqdm(total=len(jobs), unit="pile", desc=f"collect {cfg.scene}",
+               disable=not cfg.progress, dynamic_ncols=True)
+    try:
+        for res in results:
+            sink.write(res)
+            stats.piles_done += 1
+            stats.piles_skipped += bool(res.skipped)
+            stats.attempts += res.attempts
+            stats.retrievals += len(res.retrieval)
+            stats.successes += res.successes
+            stats.pick_places += len(res.adaptation)
+            stats.reasons.update(res.reasons)
+            stats.dropped.update(res.dropped)
+            stats.wall_time = time.perf_counter() - start
+            bar.update(1)
+            bar.set_postfix(attempts_per_s=f"{stats.attempts_per_s:.2f}",
+                            success=f"{stats.successes}/{stats.retrievals}")
+            if on_pile is not None:
+                on_pile(res)
+    finally:
+        bar.close()
+        close = getattr(results, "close", None)
+        if close is not None:
+            close()  # stop the pool / cancel Ray tasks of piles not written
+        sink.close()
+        stats.wall_time = time.perf_counter() - start
+    return stats
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m affordance.collect",
+        description="Collect retrieval / pick-and-place samples by the random strategy "
+                    "(resumable: rerun the same command to continue).")
+    p.add_argument("--scene", required=True, help="scene name (washer, sofa, basket)")
+    p.add_argument("--out", required=True,
+                   help="output directory (DIR/retrieval, DIR/adaptation are written)")
+    p.add_argument("--piles", type=int, required=True, help="number of piles in the run")
+    p.add_argument("--retrievals-per-pile", type=int, default=10,
+                   help="random retrievals per pile (default %(default)s)")
+    p.add_argument("--pick-place-per-pile", type=int, default=0,
+                   help="random pick-and-places per pile (default %(default)s)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel workers; 0: every core / every Ray CPU (default 1)")
+    p.add_argument("--backend", default="local", choices=[b.value for b in Backend])
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--seed", type=int, default=0, help="run seed; pile i's seed derives from "
+                   "(seed, i) (default %(default)s)")
+    p.add_argument("--garments", type=int, help="garments per pile (default: the scene's range)")
+    p.add_argument("--resolution", type=float,
+                   help="garment edge length, m (default: per category; 0.04 is coarse)")
+    p.add_argument("--categories", help="comma-separated garment categories to draw from")
+    p.add_argument("--num-points", type=int, default=4096,
+                   help="observed cloud size (default %(default)s)")
+    p.add_argument("--arch", default="cpu", help="Taichi arch of the workers (default cpu)")
+    p.add_argument("--threads-per-worker", type=int, help="Taichi CPU threads per worker "
+                   "(default: cores / workers; 1 on Ray)")
+    p.add_argument("--max-piles", type=int, help="stop after this many new piles")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> CollectConfig:
+    return CollectConfig(
+        scene=a.scene, out=a.out, piles=a.piles, retrievals_per_pile=a.retrievals_per_pile,
+        pick_place_per_pile=a.pick_place_per_pile, workers=a.workers or None,
+        backend=a.backend, address=a.address, seed=a.seed, garments=a.garments,
+        resolution=a.resolution,
+        categories=tuple(c for c in a.categories.split(",") if c) if a.categories else None,
+        num_points=a.num_points, arch=a.arch, threads_per_worker=a.threads_per_worker,
+        max_piles=a.max_piles, progress=not a.no_progress)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    try:
+        if a.workers < 0:
+            raise CollectError(f"--workers must be >= 0, got {a.workers}")
+        cfg = config_from_args(a)
+        stats = collect(cfg)
+    except (CollectError, DataError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: the piles written so far are kept; rerun to resume",
+              file=sys.stderr)
+        return 130
+    print(stats.summary())
+    if stats.stopped_early:
+        print(f"stopped after --max-piles {cfg.max_piles}; rerun to collect the rest")
+    for kind in cfg.kinds:
+        print(f"  {kind.value}: {pathlib.Path(cfg.out) / kind.value}")
+    return 0
+
+
+if __name__ == "__main__":
+    # Run the imported module's main, not this __main__ copy: workers unpickle jobs and
+    # functions by their module name, which must be affordance.collect in every process.
+    from affordance.collect import main as _main
+
+    raise SystemExit(_main())

@@ -1,0 +1,251 @@
+"""Data collection: per-pile seeding, parallel workers, resume after a kill, Ray backend.
+
+The simulator tests use 2-garment washer piles at a coarse 4 cm resolution, 512-point
+clouds and 2 retrievals + 1 pick-and-place per pile, so a pile takes seconds."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from affordance import collect as C
+from affordance.data import (
+    AdaptationSample,
+    RetrievalSample,
+    SampleKind,
+    ShardDataset,
+    read_manifest,
+)
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMALL = dict(scene="washer", piles=3, retrievals_per_pile=2, pick_place_per_pile=1, seed=7,
+             garments=2, resolution=0.04, num_points=512, progress=False)
+R, Q = SMALL["retrievals_per_pile"], SMALL["pick_place_per_pile"]
+
+
+def _cfg(out, **kw) -> C.CollectConfig:
+    return C.CollectConfig(out=str(out), **{**SMALL, **kw})
+
+
+def _load(root: pathlib.Path, kind: SampleKind) -> dict[str, np.ndarray]:
+    """Every sample of a dataset directory, in a canonical order (pile, then action)."""
+    m = read_manifest(root / kind.value)
+    parts = []
+    for sh in m["shards"]:
+        with np.load(root / kind.value / sh["file"]) as z:
+            parts.append({k: z[k] for k in z.files if k != "categories"})
+    a = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    keys = ([a["action_index"]] if kind is SampleKind.RETRIEVAL
+            else [a["place_index"], a["pick_index"]])
+    order = np.lexsort([*keys, a["pile_seed"]])
+    return {k: v[order] for k, v in a.items()}
+
+
+def _piles(root: pathlib.Path, kind: SampleKind) -> list[int]:
+    return sorted(_load(root, kind)["pile_seed"].tolist())
+
+
+def _skipped(root: pathlib.Path) -> set[int]:
+    p = root / C.SKIPPED
+    return {d["pile_seed"] for d in json.loads(p.read_text())["piles"]} if p.exists() else set()
+
+
+def _assert_same(a: pathlib.Path, b: pathlib.Path, piles: set[int] | None = None) -> None:
+    for kind in (SampleKind.RETRIEVAL, SampleKind.ADAPTATION):
+        x, y = _load(a, kind), _load(b, kind)
+        if piles is not None:
+            keep = np.isin(x["pile_seed"], list(piles))
+            x = {k: v[keep] for k, v in x.items()}
+        assert x.keys() == y.keys()
+        for k in x:
+            if x[k].dtype.kind == "f":
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{kind.value} {k}")
+            else:
+                assert (x[k] == y[k]).all(), f"{kind.value} {k}"
+
+
+# --------------------------------------------------------------------------- no simulator
+
+
+def test_pile_seeds_are_deterministic_and_distinct():
+    seeds = [C.pile_seed(0, i) for i in range(200)]
+    assert seeds == [C.pile_seed(0, i) for i in range(200)]
+    assert len(set(seeds)) == 200 and all(0 <= s < 2**63 for s in seeds)
+    # A hash of (seed, index), not seed + index: neighbouring runs share no piles.
+    assert not set(seeds) & {C.pile_seed(1, i) for i in range(200)}
+    with pytest.raises(ValueError):
+        C.pile_seed(-1, 0)
+
+
+def test_action_sampling_is_seeded_by_the_pile_and_skips_padding():
+    rng = np.random.default_rng(0)
+    pts = rng.random((50, 3)).astype(np.float32)
+    padded = np.concatenate([pts, pts[:14]])  # a padded observation repeats points
+    a = C.sample_retrieval_indices(padded, 50, C.action_rng(11, SampleKind.RETRIEVAL))
+    b = C.sample_retrieval_indices(padded, 50, C.action_rng(11, SampleKind.RETRIEVAL))
+    assert (a == b).all()
+    assert sorted(a.tolist()) == list(range(50))  # each distinct point once, no repeat
+    c = C.sample_retrieval_indices(padded, 5, C.action_rng(12, SampleKind.RETRIEVAL))
+    assert not (c == a[:5]).all()
+    pairs = C.sample_pick_place_indices(padded, 200, C.action_rng(11, SampleKind.ADAPTATION))
+    assert pairs.shape == (200, 2) and (pairs[:, 0] != pairs[:, 1]).all() and pairs.max() < 50
+    assert len(np.unique(pairs[:, 1])) > 40  # the place is spread over the cloud
+    # Padding changes nothing: the draws depend on the distinct points only.
+    assert (C.sample_pick_place_indices(pts, 200, C.action_rng(11, SampleKind.ADAPTATION))
+            == pairs).all()
+    assert len(C.sample_pick_place_indices(pts[:1], 3, np.random.default_rng(0))) == 0
+
+
+def test_config_validation_and_cli_errors(tmp_path, capsys):
+    with pytest.raises(C.CollectError, match="valid scenes: basket, sofa, washer"):
+        _cfg(tmp_path, scene="laundromat")
+    for bad in (dict(piles=0), dict(retrievals_per_pile=0, pick_place_per_pile=0),
+                dict(workers=0), dict(address="x:1"), dict(categories=("cape",))):
+        with pytest.raises(C.CollectError):
+            _cfg(tmp_path, **bad)
+    assert _cfg(tmp_path, categories=("Scarf",)).categories == ("scarf",)
+    rc = C.main(["--scene", "nope", "--out", str(tmp_path), "--piles", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "valid scenes" in err[0]
+    (tmp_path / "file").write_text("x")
+    assert C.main(["--scene", "washer", "--out", str(tmp_path / "file"), "--piles", "1"]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_ray_backend_without_ray_says_how_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(C.CollectError, match=r'pip install "taichi-garment\[ray\]"'):
+        C._ray_init(None)
+
+
+def test_pipeline_heatmap_png(tmp_path):
+    from affordance.pipeline import save_heatmap
+
+    pts = np.random.default_rng(0).random((300, 3)).astype(np.float32)
+    save_heatmap(tmp_path / "h.png", pts, pts[:, 2], "test", view=(22.0, 180.0))
+    assert (tmp_path / "h.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _fake(kind: SampleKind, seed: int):
+    pts = np.random.default_rng(seed % 1000).random((16, 3)).astype(np.float32)
+    common = dict(points=pts, garment_ids=np.zeros(16, int), categories=("scarf",),
+                  scene="washer", pile_seed=seed)
+    if kind is SampleKind.RETRIEVAL:
+        return RetrievalSample(**common, action_point=pts[0], label=1)
+    return AdaptationSample(**common, pick_point=pts[0], place_point=pts[1], points_after=pts)
+
+
+def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
+    cfg = _cfg(tmp_path, num_points=16)
+    jobs, done = C.plan(cfg)
+    assert done == 0 and [j.pile_seed for j in jobs] == [C.pile_seed(7, i) for i in range(3)]
+    s0, s1 = C.pile_seed(7, 0), C.pile_seed(7, 1)
+    # Pile 0 fully on disk; pile 1's retrieval shard written, its adaptation one not (a
+    # crash between the two writes).
+    sink = C._Sink(cfg)
+    sink.writers[SampleKind.RETRIEVAL].extend([_fake(SampleKind.RETRIEVAL, s) for s in (s0, s1)])
+    sink.writers[SampleKind.ADAPTATION].add(_fake(SampleKind.ADAPTATION, s0))
+    sink.close()
+    jobs, done = C.plan(cfg, C._Sink(cfg))
+    assert done == 1
+    assert [(j.index, j.retrievals, j.pick_places) for j in jobs] == [(1, 0, Q), (2, R, Q)]
+    # A pile that gave no samples is recorded, so it is not redone either.
+    C._Sink(cfg).write(C.PileResult(jobs[1], [], [], {}, {}, skipped="pile: spilled"))
+    jobs, done = C.plan(cfg, C._Sink(cfg))
+    assert done == 2 and [j.index for j in jobs] == [1]
+    with pytest.raises(C.CollectError, match="other settings"):
+        C._Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
+
+
+# --------------------------------------------------------------------------- simulator
+
+
+@pytest.fixture(scope="module")
+def two_workers(tmp_path_factory):
+    out = tmp_path_factory.mktemp("two_workers")
+    stats = C.collect(_cfg(out, workers=2))
+    return out, stats
+
+
+def test_two_local_workers_write_every_pile_once(two_workers):
+    out, stats = two_workers
+    seeds = [C.pile_seed(SMALL["seed"], i) for i in range(SMALL["piles"])]
+    skipped = _skipped(out)
+    built = sorted(set(seeds) - skipped)
+    assert stats.piles_done == SMALL["piles"] and len(built) >= 2
+    for kind, per_pile in ((SampleKind.RETRIEVAL, R), (SampleKind.ADAPTATION, Q)):
+        m = read_manifest(out / kind.value)
+        assert m["sample_kind"] == kind.value and m["num_points"] == SMALL["num_points"]
+        assert m["meta"]["collect"]["washer"]["retrievals_per_pile"] == R
+        # One shard per pile, every built pile exactly once with all its samples.
+        assert sorted(p for sh in m["shards"] for _, p in sh["piles"]) == built
+        assert all(sh["num_samples"] == per_pile for sh in m["shards"])
+        assert _piles(out, kind) == sorted(built * per_pile)
+    a = _load(out, SampleKind.ADAPTATION)
+    assert (a["label"] == 255).all() and a["points_after"].shape == a["points"].shape
+    assert not np.array_equal(a["points_after"], a["points"])  # the action moved cloth
+    r = _load(out, SampleKind.RETRIEVAL)
+    np.testing.assert_array_equal(r["action_point"],
+                                  r["points"][np.arange(len(r["points"])), r["action_index"]])
+    assert set(r["label"].tolist()) <= {0, 1} and stats.retrievals == len(r["label"])
+    assert len(ShardDataset(out / "retrieval", "retrieval", split="all")) == len(r["label"])
+
+
+def test_killed_run_resumes_with_every_pile_once_and_same_samples(two_workers, tmp_path):
+    ref, _ = two_workers
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "affordance.collect", "--out", str(out), "--workers", "1",
+           "--no-progress"]
+    for k, v in SMALL.items():
+        if k != "progress":
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    manifest = out / "adaptation" / "manifest.json"
+    try:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline and proc.poll() is None:
+            if manifest.is_file() and read_manifest(manifest.parent)["num_samples"] > 0:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, "the collector ended before it could be killed"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # its own session: only the collector
+        proc.wait()
+    on_disk = set(_piles(out, SampleKind.ADAPTATION))
+    assert 1 <= len(on_disk) < SMALL["piles"]
+    # Resume in two sessions (1 worker here, 2 in the reference run): the first bounded by
+    # --max-piles, the second finishing.
+    first = C.collect(_cfg(out, workers=1, max_piles=1))
+    assert first.piles_done == 1 and first.piles_already_done == len(on_disk)
+    assert first.stopped_early == (len(on_disk) + 1 < SMALL["piles"])
+    C.collect(_cfg(out, workers=1))
+    assert C.collect(_cfg(out, workers=1)).piles_done == 0  # nothing left to do
+    assert _skipped(out) == _skipped(ref)
+    for kind in (SampleKind.RETRIEVAL, SampleKind.ADAPTATION):
+        assert _piles(out, kind) == _piles(ref, kind)  # no pile lost, none twice
+    _assert_same(ref, out)  # 1 vs 2 workers, killed or not: the same samples
+
+
+def test_ray_backend_gives_the_same_shards(two_workers, tmp_path):
+    ray = pytest.importorskip("ray")
+    ref, _ = two_workers
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        stats = C.collect(_cfg(tmp_path, piles=2, workers=2, backend="ray"))
+    finally:
+        ray.shutdown()
+    assert stats.piles_done == 2
+    for kind in (SampleKind.RETRIEVAL, SampleKind.ADAPTATION):
+        m = read_manifest(tmp_path / kind.value)
+        assert m["sample_kind"] == kind.value and m["num_points"] == SMALL["num_points"]
+    first_two = {C.pile_seed(SMALL["seed"], i) for i in range(2)}
+    _assert_same(ref, tmp_path, piles=first_two)
