@@ -12,6 +12,8 @@ from taichi_garment import colliders as _colliders
 
 vec3 = ti.math.vec3
 NEIGHBOR_CAPACITY = 32
+# Particles per block of the neighbour-list validity check (contiguous indices).
+SPREAD_BLOCK = 256
 
 Vec3Arr = ti.types.ndarray(dtype=vec3, ndim=1)
 Vec2Arr = ti.types.ndarray(dtype=ti.math.vec2, ndim=1)
@@ -47,38 +49,51 @@ def _predict(
 @ti.func
 def _project_spring(
     s, x: ti.template(), x_prev: ti.template(), w: ti.template(), pairs: ti.template(),
-    params: ti.template(), lam: ti.template(), inv_h2, h, damp: ti.template(),
+    params: ti.template(), lam: ti.template(), inv_h2, h, first: ti.template(),
 ):
+    """XPBD projection of spring s (params[s] = rest length m, compliance m/N, damping 1/s).
+
+    ``first``: the substep's first pass, which starts the multiplier from zero (so no
+    separate reset pass is needed) and damps the spring. ``inv_h2`` (1/s^2) comes from
+    the host: derived in the kernel, fast math would turn the products into divisions.
+    """
     i = pairs[s][0]
     j = pairs[s][1]
     wi = w[i]
     wj = w[j]
+    lam_s = 0.0
+    if ti.static(not first):
+        lam_s = lam[s]
+    dlam = 0.0
     if wi + wj > 0.0:
-        d = x[i] - x[j]
+        xi = x[i]
+        xj = x[j]
+        d = xi - xj
         length = d.norm()
         if length > 1e-9:
-            n = d / length
+            n = d * (1.0 / length)
             alpha_t = params[s][1] * inv_h2
-            c = length - params[s][0]
-            dlam = (-c - alpha_t * lam[s]) / (wi + wj + alpha_t)
-            lam[s] = lam[s] + dlam
+            dlam = (params[s][0] - length - alpha_t * lam_s) / (wi + wj + alpha_t)
             corr = dlam
-            if ti.static(damp):
+            if ti.static(first):
                 # Damping in position form: remove the fraction dh/(1+dh) (implicit decay
                 # at rate d = params[2] 1/s) of this substep's relative motion along the spring.
-                rel = ((x[i] - x_prev[i]) - (x[j] - x_prev[j])).dot(n)
+                rel = (d - (x_prev[i] - x_prev[j])).dot(n)
                 dh = params[s][2] * h
-                corr -= dh / (1.0 + dh) * rel / (wi + wj)
-            x[i] = x[i] + wi * corr * n
-            x[j] = x[j] - wj * corr * n
+                corr -= dh * rel / ((1.0 + dh) * (wi + wj))
+            x[i] = xi + wi * corr * n
+            x[j] = xj - wj * corr * n
+    lam[s] = lam_s + dlam
 
 
 @ti.func
 def _gather_contact(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), radius: ti.template(),
-    friction: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
+    friction_sqrt: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
 ):
-    """Sum of contact corrections on particle i from its neighbour list (Jacobi)."""
+    """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
+    the number of contacts. ``friction_sqrt`` (N,) holds the square roots of the
+    [static, kinetic] coefficients: a pair's coefficient is their geometric mean."""
     dx = vec3(0.0)
     count = 0
     wi = w[i]
@@ -87,7 +102,7 @@ def _gather_contact(
         xi = x[i]
         step_i = xi - x_prev[i]
         ri = radius[i]
-        fi = friction[i]
+        fi = friction_sqrt[i]
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             d = xi - x[j]
@@ -95,18 +110,19 @@ def _gather_contact(
             rest = ri + radius[j]
             if dist2 < rest * rest and dist2 > 1e-18:
                 dist = ti.sqrt(dist2)
-                share = wi / (wi + w[j])
-                n = d / dist
+                n = d * (1.0 / dist)
                 pen = rest - dist
                 rel = step_i - (x[j] - x_prev[j])
                 rel_t = rel - rel.dot(n) * n
-                slip = rel_t.norm()
-                fj = friction[j]
-                mu_s = ti.sqrt(fi[0] * fj[0])
+                slip2 = rel_t.dot(rel_t)
+                mu = fi * friction_sqrt[j]
                 scale = 1.0
-                if slip >= mu_s * pen:
-                    scale = ti.min(1.0, ti.sqrt(fi[1] * fj[1]) * pen / slip)
-                dx += share * (pen * n - scale * rel_t)
+                # Static while the slip is below mu_s times the penetration, else reduced
+                # by mu_k times it.
+                limit = mu[0] * pen
+                if slip2 > limit * limit:
+                    scale = ti.min(1.0, mu[1] * pen / ti.sqrt(slip2))
+                dx += (wi / (wi + w[j])) * (pen * n - scale * rel_t)
                 count += 1
     return dx, count
 
@@ -133,14 +149,29 @@ def measure_particles(
                 ti.atomic_max(out[g, 0], s)
 
 
+# Buckets of the spatial hash: each run of ROW_BUCKETS cells along x (aligned) hashes to a
+# group of as many consecutive buckets, filled in x order, so the cells of a row that a
+# query sphere crosses are at most two contiguous runs of sorted particles.
+ROW_BUCKETS = 16
+
+
 @ti.func
 def _cell_of(p, inv_cell):
     return ti.cast(ti.floor(p * inv_cell), ti.i32)
 
 
 @ti.func
-def _hash(c, mask):
-    return ((c[0] * 73856093) ^ (c[1] * 19349663) ^ (c[2] * 83492791)) & mask
+def _bucket(c, mask):
+    """Bucket of cell c (ivec3): hash of its run of cells in the high bits, x in the low."""
+    run = ((c[0] // ROW_BUCKETS) * 73856093) ^ (c[1] * 19349663) ^ (c[2] * 83492791)
+    return (run * ROW_BUCKETS + (c[0] & (ROW_BUCKETS - 1))) & mask
+
+
+@ti.func
+def _gap_to_cell(p, c, cell):
+    """Distance (m) along one axis from coordinate p to the cell [c, c+1) * cell."""
+    lo = c * cell
+    return ti.max(0.0, ti.max(lo - p, p - (lo + cell)))
 
 
 @ti.func
@@ -162,9 +193,74 @@ def _excluded(i, j, excl_offsets: ti.template(), excl_indices: ti.template()):
     return found
 
 
+@ti.func
+def _may_collide(
+    i, j, gi, gj, reach, rest: ti.template(), excl_offsets: ti.template(),
+    excl_indices: ti.template(),
+):
+    """Whether enabled particle j (garment gj) is a contact partner of i (garment gi):
+    another particle, and if of the same garment, neither joined to i by a spring nor
+    closer than the contact distance ``reach`` m at rest."""
+    ok = j != i
+    if ok and gi == gj:
+        if (rest[i] - rest[j]).norm() < reach:
+            ok = False
+        elif _excluded(i, j, excl_offsets, excl_indices):
+            ok = False
+    return ok
+
+
+@ti.func
+def _insert_sorted(i, j, count, nbr: ti.template(), overflow: ti.template()):
+    """Insert j into the sorted list nbr[i, :count]; returns the new count.
+
+    When full, the lowest indices are kept (independent of the order candidates come in).
+    A candidate can come twice (two columns may share a bucket group): kept once.
+    """
+    k = count
+    while k > 0:
+        if nbr[i, k - 1] <= j:
+            break
+        k -= 1
+    if not (k > 0 and nbr[i, k - 1] == j):
+        full = count == NEIGHBOR_CAPACITY
+        if full:
+            ti.atomic_add(overflow[0], 1)
+        if not (full and k == count):
+            if full:
+                count -= 1
+            m = count
+            while m > k:
+                nbr[i, m] = nbr[i, m - 1]
+                m -= 1
+            nbr[i, k] = j
+            count += 1
+    return count
+
+
+@ti.func
+def _scan_run(
+    i, xi, ri, gi, count, first, last, margin, bucket_items: ti.template(),
+    bucket_points: ti.template(), rest: ti.template(), excl_offsets: ti.template(),
+    excl_indices: ti.template(), nbr: ti.template(), overflow: ti.template(),
+):
+    """Add the partners of i among bucket slots [first, last) to its sorted list."""
+    for slot in range(first, last):
+        q = bucket_points[slot]
+        reach = ri + q[3]
+        d = xi - ti.Vector([q[0], q[1], q[2]])
+        within = reach + margin
+        if d.dot(d) < within * within:
+            item = bucket_items[slot]
+            if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets, excl_indices):
+                count = _insert_sorted(i, item[0], count, nbr, overflow)
+    return count
+
+
 @ti.kernel
 def build_neighbors(
     x: Vec3Arr,
+    x_build: Vec3Arr,
     rest: Vec3Arr,
     radius: FArr,
     garment: IArr,
@@ -173,127 +269,196 @@ def build_neighbors(
     excl_indices: IArr,
     bucket_of: IArr,
     bucket_start: IArr,
-    bucket_cursor: IArr,
-    bucket_items: IArr,
+    bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     nbr: IArr2,
     nbr_count: IArr,
     overflow: IArr,
-    inv_cell: ti.f32,
+    build_box: Vec3Arr2,
+    cell: ti.f32,
     margin: ti.f32,
+    max_radius: ti.f32,
 ):
-    """Spatial-hash neighbour lists: for each particle, the (up to NEIGHBOR_CAPACITY)
-    lowest-index particles within contact distance + ``margin`` that may collide with it.
+    """Spatial-hash neighbour lists: for each enabled particle i, the (up to
+    NEIGHBOR_CAPACITY) lowest-index enabled particles j that may collide with it and lie
+    within r_i + r_j + ``margin`` m; records x_build = x (N,3) m and the boxes of enabled
+    positions per block of SPREAD_BLOCK particles, build_box (2, ceil(N / SPREAD_BLOCK)),
+    for the validity check of :func:`lists_excess`.
 
-    Lists are kept sorted by index, which makes them independent of the (thread-order)
-    order in which buckets were filled, hence deterministic.
+    Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
+    ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
+    radius m). A query sphere of radius r_i + ``max_radius`` + ``margin`` spans at most
+    ceil(radius / ``cell``) cells to each side. Lists are kept sorted by index, so they do
+    not depend on the order candidates are visited in: deterministic.
     """
-    mask = bucket_cursor.shape[0] - 1
-    for b in bucket_cursor:
-        bucket_cursor[b] = 0
+    mask = bucket_start.shape[0] - 3
+    inv_cell = 1.0 / cell
     overflow[0] = 0
-    for i in x:
-        b = _hash(_cell_of(x[i], inv_cell), mask)
-        bucket_of[i] = b
-        ti.atomic_add(bucket_cursor[b], 1)
-    bucket_start[0] = 0
+    # Counting sort of particles by bucket, serial: a few passes over small arrays cost less
+    # than the barriers of a parallel sort, and slots come out in particle order.
     ti.loop_config(serialize=True)
-    for b in range(mask + 1):
-        bucket_start[b + 1] = bucket_start[b] + bucket_cursor[b]
-    for b in bucket_cursor:
-        bucket_cursor[b] = bucket_start[b]
+    for b in range(mask + 3):
+        bucket_start[b] = 0
+    ti.loop_config(serialize=True)
+    for i in range(x.shape[0]):
+        b = -1
+        if enabled[i] != 0:
+            b = _bucket(_cell_of(x[i], inv_cell), mask)
+            bucket_start[b + 2] = bucket_start[b + 2] + 1
+        bucket_of[i] = b
+    ti.loop_config(serialize=True)
+    for b in range(2, mask + 3):
+        bucket_start[b] = bucket_start[b] + bucket_start[b - 1]
+    ti.loop_config(serialize=True)
+    for i in range(x.shape[0]):
+        # bucket_start[b + 1] is the next free slot of bucket b; once all are placed,
+        # bucket b holds slots [bucket_start[b], bucket_start[b + 1]).
+        b = bucket_of[i]
+        if b >= 0:
+            slot = bucket_start[b + 1]
+            bucket_start[b + 1] = slot + 1
+            bucket_items[slot] = ti.math.ivec2(i, garment[i])
+            bucket_points[slot] = ti.math.vec4(x[i][0], x[i][1], x[i][2], radius[i])
     for i in x:
-        slot = ti.atomic_add(bucket_cursor[bucket_of[i]], 1)
-        bucket_items[slot] = i
-        # A bucket-ordered copy of (position, radius): candidate scans read contiguous memory.
-        bucket_points[slot] = ti.math.vec4(x[i][0], x[i][1], x[i][2], radius[i])
-    for i in x:
+        x_build[i] = x[i]
         count = 0
         if enabled[i] != 0:
             xi = x[i]
             ri = radius[i]
             gi = garment[i]
             ci = _cell_of(xi, inv_cell)
-            for dz, dy, dx in ti.ndrange((-1, 2), (-1, 2), (-1, 2)):
-                b = _hash(ci + ti.Vector([dx, dy, dz]), mask)
-                for slot in range(bucket_start[b], bucket_start[b + 1]):
-                    q = bucket_points[slot]
-                    reach = ri + q[3]
-                    d = xi - ti.Vector([q[0], q[1], q[2]])
-                    if d.dot(d) >= (reach + margin) ** 2:
-                        continue
-                    j = bucket_items[slot]
-                    if j == i or enabled[j] == 0:
-                        continue
-                    if gi == garment[j]:
-                        if (rest[i] - rest[j]).norm() < reach:
-                            continue
-                        if _excluded(i, j, excl_offsets, excl_indices):
-                            continue
-                    # Sorted insert; when full keep the lowest indices (order-independent).
-                    # Two cells may hash to one bucket, so a candidate can come twice.
-                    k = count
-                    while k > 0 and nbr[i, k - 1] > j:
-                        k -= 1
-                    if k > 0 and nbr[i, k - 1] == j:
-                        continue
-                    if count == NEIGHBOR_CAPACITY:
-                        ti.atomic_add(overflow[0], 1)
-                        if k == count:
-                            continue
-                        count -= 1
-                    m = count
-                    while m > k:
-                        nbr[i, m] = nbr[i, m - 1]
-                        m -= 1
-                    nbr[i, k] = j
-                    count += 1
+            search = ri + max_radius + margin
+            span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
+            for dz in range(-span, span + 1):
+                gz = _gap_to_cell(xi[2], ci[2] + dz, cell)
+                for dy in range(-span, span + 1):
+                    gy = _gap_to_cell(xi[1], ci[1] + dy, cell)
+                    left2 = search * search - gy * gy - gz * gz
+                    if left2 > 0.0:
+                        # This row's cells within reach, as runs that stay in a bucket group.
+                        half = ti.sqrt(left2)
+                        cx = ti.cast(ti.floor((xi[0] - half) * inv_cell), ti.i32)
+                        last = ti.cast(ti.floor((xi[0] + half) * inv_cell), ti.i32)
+                        while cx <= last:
+                            run_end = ti.min(last, cx | (ROW_BUCKETS - 1))
+                            b0 = _bucket(ti.Vector([cx, ci[1] + dy, ci[2] + dz]), mask)
+                            count = _scan_run(
+                                i, xi, ri, gi, count, bucket_start[b0],
+                                bucket_start[b0 + run_end - cx + 1], margin, bucket_items,
+                                bucket_points, rest, excl_offsets, excl_indices, nbr, overflow,
+                            )  # fmt: skip
+                            cx = run_end + 1
         nbr_count[i] = count
-
-
-SPREAD_BLOCK = 256
-
-
-@ti.kernel
-def displacement_spread(x: Vec3Arr, x_build: Vec3Arr, enabled: IArr, blocks: Vec3Arr2) -> ti.f32:
-    """Diagonal (m) of the bounding box of displacements since the last neighbour build.
-
-    Any two particles have approached each other by at most this much, so neighbour
-    lists built with a margin larger than it are still complete. Min/max per block of
-    particles, then over blocks: no float atomics, so the decision is deterministic.
-    """
     n = x.shape[0]
-    for b in range(blocks.shape[1]):
+    for b in range(build_box.shape[1]):
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
             if enabled[i] != 0:
-                d = x[i] - x_build[i]
-                lo = ti.min(lo, d)
-                hi = ti.max(hi, d)
-        blocks[0, b] = lo
-        blocks[1, b] = hi
-    lo = vec3(1e30)
-    hi = vec3(-1e30)
+                lo = ti.min(lo, x[i])
+                hi = ti.max(hi, x[i])
+        build_box[0, b] = lo
+        build_box[1, b] = hi
+
+
+@ti.func
+def _add_displacement(
+    i, lo, hi, x: ti.template(), v: ti.template(), x_build: ti.template(),
+    enabled: ti.template(), gravity, h,
+):
+    """Grow the box [lo, hi] (m) by particle i's displacement since the last neighbour
+    build after one more free substep of h s: where the next substep's contact passes
+    look (its predicted positions, plus corrections)."""
+    if enabled[i] != 0:
+        d = x[i] + (v[i] + gravity * h) * h - x_build[i]
+        lo = ti.min(lo, d)
+        hi = ti.max(hi, d)
+    return lo, hi
+
+
+@ti.func
+def _box_gap(lo_a, hi_a, lo_b, hi_b):
+    """Distance (m) between the boxes [lo_a, hi_a] and [lo_b, hi_b] (0 if they overlap)."""
+    return ti.max(0.0, ti.max(lo_b - hi_a, lo_a - hi_b)).norm()
+
+
+@ti.func
+def _lists_excess(
+    disp: ti.template(), build_box: ti.template(), excess: ti.template(), margin, contact,
+):
+    """How far (m) the neighbour lists are from missing a contact; > 0: rebuild them.
+
+    For blocks a, b of particles, with boxes of displacement since the build disp[:, a]
+    and of position at the build build_box[:, a]: particles i of a and j of b have closed
+    in by at most ``bound``, the diagonal of the box of d_i - d_j. A pair missing from
+    the lists was at least max(contact + ``margin``, gap(a, b)) m apart, so it cannot be
+    in contact (closer than ``contact`` m, the largest contact distance) while ``bound``
+    <= max(margin, gap - contact). Far-apart blocks thus never force a rebuild. Per-block
+    maxima, then over blocks: deterministic.
+    """
+    nb = disp.shape[1]
+    ti.loop_config(block_dim=1)
+    for a in range(nb):
+        worst = -1e30
+        if disp[0, a][0] <= disp[1, a][0]:
+            for b in range(a, nb):
+                if disp[0, b][0] <= disp[1, b][0]:
+                    bound = ti.max(disp[1, a] - disp[0, b], disp[1, b] - disp[0, a]).norm()
+                    gap = _box_gap(build_box[0, a], build_box[1, a], build_box[0, b],
+                                   build_box[1, b])
+                    worst = ti.max(worst, bound - ti.max(margin, gap - contact))
+        excess[a] = worst
+    result = -1e30
     ti.loop_config(serialize=True)
-    for b in range(blocks.shape[1]):
-        lo = ti.min(lo, blocks[0, b])
-        hi = ti.max(hi, blocks[1, b])
-    spread = 0.0
-    if lo[0] <= hi[0]:
-        spread = (hi - lo).norm()
-    return spread
+    for a in range(nb):
+        result = ti.max(result, excess[a])
+    return result
+
+
+@ti.func
+def _measure_displacements(
+    x: ti.template(), v: ti.template(), x_build: ti.template(), enabled: ti.template(),
+    disp: ti.template(), gravity, h,
+):
+    """disp[:, b] = box of the displacements of block b (see :func:`_add_displacement`)."""
+    n = x.shape[0]
+    ti.loop_config(block_dim=1)
+    for b in range(disp.shape[1]):
+        lo = vec3(1e30)
+        hi = vec3(-1e30)
+        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
+            lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
+        disp[0, b] = lo
+        disp[1, b] = hi
+
+
+@ti.kernel
+def lists_excess(
+    x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, disp: Vec3Arr2,
+    build_box: Vec3Arr2, excess: FArr, gravity: vec3, h: ti.f32, margin: ti.f32,
+    contact: ti.f32,
+) -> ti.f32:
+    """The check of :func:`_lists_excess` (m; > 0: rebuild) for the current state.
+
+    ``disp`` and ``build_box`` (2, ceil(N / SPREAD_BLOCK)) vec3, ``excess`` (ceil(N /
+    SPREAD_BLOCK),) scratch; ``contact`` m is twice the largest contact radius.
+    """
+    _measure_displacements(x, v, x_build, enabled, disp, gravity, h)
+    return _lists_excess(disp, build_box, excess, margin, contact)
 
 
 @ti.func
 def _collide(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), thickness: ti.template(),
-    friction: ti.template(), ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(),
-    grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(), num_colliders,
+    friction_sqrt: ti.template(), ops: ti.template(), prim_i: ti.template(),
+    prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(),
+    num_colliders,
 ):
     """Keep particle i ``thickness`` m outside every SDF collider, with Coulomb friction:
     this substep's tangential slip is cancelled while below mu_s times the penetration
-    (static), else reduced by mu_k times it (kinetic)."""
+    (static), else reduced by mu_k times it (kinetic); a coefficient is the geometric mean
+    of the collider's and the cloth's (``friction_sqrt``: square roots, see
+    :func:`_gather_contact`)."""
     if w[i] > 0.0:
         for c in range(num_colliders):
             if _colliders.aabb_distance(c, x[i], coll_f) <= thickness[i]:
@@ -304,19 +469,64 @@ def _collide(
                     xi = x[i] + pen * n
                     rel = xi - x_prev[i]
                     rel_t = rel - rel.dot(n) * n
-                    slip = rel_t.norm()
-                    mu_s = ti.sqrt(coll_f[c, 0] * friction[i][0])
+                    slip2 = rel_t.dot(rel_t)
+                    fi = friction_sqrt[i]
+                    limit = ti.sqrt(coll_f[c, 0]) * fi[0] * pen
                     scale = 1.0
-                    if slip >= mu_s * pen:
-                        scale = ti.min(1.0, ti.sqrt(coll_f[c, 1] * friction[i][1]) * pen / slip)
+                    if slip2 > limit * limit:
+                        scale = ti.min(1.0, ti.sqrt(coll_f[c, 1]) * fi[1] * pen / ti.sqrt(slip2))
                     x[i] = xi - scale * rel_t
 
 
+@ti.func
+def _begin_iteration(
+    i, it: ti.template(), contact_from: ti.template(), x: ti.template(), v: ti.template(),
+    x_prev: ti.template(), w: ti.template(), dx: ti.template(), inv_mass: ti.template(),
+    enabled: ti.template(), attach: ti.template(), attach_offset: ti.template(),
+    handles: ti.template(), alpha, gravity, h,
+):
+    """Particle i's share of an iteration start: the prediction in the first iteration,
+    else the contact correction (m) of the previous iteration's Jacobi pass, if it had one."""
+    if ti.static(it == 0):
+        _predict(i, x, v, x_prev, w, inv_mass, enabled, attach, attach_offset, handles,
+                 alpha, gravity, h)
+    elif ti.static(it - 1 >= contact_from):
+        x[i] = x[i] + dx[i]
+
+
+@ti.func
+def _finish_particle(
+    i, with_contact: ti.template(), x: ti.template(), v: ti.template(), x_prev: ti.template(),
+    w: ti.template(), dx: ti.template(), thickness: ti.template(),
+    friction_sqrt: ti.template(), ops: ti.template(), prim_i: ti.template(),
+    prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(),
+    num_colliders, inv_h,
+):
+    """Last contact correction, collider push-out with friction, v = (x - x_prev) / h."""
+    if ti.static(with_contact):
+        x[i] = x[i] + dx[i]
+    _collide(i, x, x_prev, w, thickness, friction_sqrt, ops, prim_i, prim_f, grid, coll_i,
+             coll_f, num_colliders)
+    v[i] = (x[i] - x_prev[i]) * inv_h
+
+
+@ti.func
+def _contact_pass(
+    x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
+    radius: ti.template(), friction_sqrt: ti.template(), nbr: ti.template(),
+    nbr_count: ti.template(), relaxation,
+):
+    """Averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase."""
+    for i in x:
+        corr, count = _gather_contact(i, x, x_prev, w, radius, friction_sqrt, nbr, nbr_count)
+        dx[i] = corr * (relaxation / ti.max(count, 1))
+
+
 @ti.kernel
-def substep(
+def substep_colored(
     num_colors: ti.template(),
     iterations: ti.template(),
-    with_contact: ti.template(),
+    contact_from: ti.template(),
     x: Vec3Arr,
     v: Vec3Arr,
     x_prev: Vec3Arr,
@@ -332,7 +542,7 @@ def substep(
     params: Vec3Arr,
     color_offsets: IArr,
     radius: FArr,
-    friction: Vec2Arr,
+    friction_sqrt: Vec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
     thickness: FArr,
@@ -346,33 +556,119 @@ def substep(
     alpha: ti.f32,
     gravity: vec3,
     h: ti.f32,
+    inv_h: ti.f32,
     relaxation: ti.f32,
 ):
-    """One XPBD substep of h seconds, fused into one launch:
+    """One XPBD substep of h seconds, fused into one launch (the many-thread schedule):
 
     1. predict positions under gravity (grasped particles follow their gripper);
     2. ``iterations`` times: project springs colour by colour (Gauss-Seidel across
-       colours, parallel within one; damping in the first pass), then cloth-cloth
-       contact as an averaged Jacobi pass over the neighbour lists;
+       colours, parallel within one; damping in the first pass), then, from iteration
+       ``contact_from`` on (``iterations``: never), cloth-cloth contact as an averaged
+       Jacobi pass over the neighbour lists;
     3. push particles out of the colliders with friction; v = (x - x_prev) / h.
     """
-    for i in x:
-        _predict(i, x, v, x_prev, w, inv_mass, enabled, attach, attach_offset, handles,
-                 alpha, gravity, h)
-    for s in lam:
-        lam[s] = 0.0
-    inv_h2 = 1.0 / (h * h)
+    inv_h2 = inv_h * inv_h
     for it in ti.static(range(iterations)):
+        if ti.static(it == 0 or it - 1 >= contact_from):
+            for i in x:
+                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, inv_mass, enabled,
+                                 attach, attach_offset, handles, alpha, gravity, h)
         for c in ti.static(range(num_colors)):
             for s in range(color_offsets[c], color_offsets[c + 1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
-        if ti.static(with_contact):
-            for i in x:
-                corr, count = _gather_contact(i, x, x_prev, w, radius, friction, nbr, nbr_count)
-                dx[i] = corr * (relaxation / ti.max(count, 1))
-            for i in x:
-                x[i] = x[i] + dx[i]
+        if ti.static(it >= contact_from):
+            _contact_pass(x, x_prev, w, dx, radius, friction_sqrt, nbr, nbr_count,
+                          relaxation)
     for i in x:
-        _collide(i, x, x_prev, w, thickness, friction, ops, prim_i, prim_f, grid, coll_i,
-                 coll_f, num_colliders)
-        v[i] = (x[i] - x_prev[i]) / h
+        _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, thickness,
+                         friction_sqrt, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders,
+                         inv_h)
+
+
+@ti.kernel
+def substep_partitioned(
+    iterations: ti.template(),
+    contact_from: ti.template(),
+    x: Vec3Arr,
+    v: Vec3Arr,
+    x_prev: Vec3Arr,
+    w: FArr,
+    dx: Vec3Arr,
+    lam: FArr,
+    inv_mass: FArr,
+    enabled: IArr,
+    attach: IArr,
+    attach_offset: Vec3Arr,
+    handles: Vec3Arr2,
+    pairs: IVec2Arr,
+    params: Vec3Arr,
+    blocks: IVec2Arr,
+    radius: FArr,
+    friction_sqrt: Vec2Arr,
+    nbr: IArr2,
+    nbr_count: IArr,
+    x_build: Vec3Arr,
+    disp: Vec3Arr2,
+    build_box: Vec3Arr2,
+    excess: FArr,
+    thickness: FArr,
+    ops: ti.types.ndarray(),
+    prim_i: ti.types.ndarray(),
+    prim_f: ti.types.ndarray(),
+    grid: ti.types.ndarray(),
+    coll_i: ti.types.ndarray(),
+    coll_f: ti.types.ndarray(),
+    num_colliders: ti.i32,
+    alpha: ti.f32,
+    gravity: vec3,
+    h: ti.f32,
+    inv_h: ti.f32,
+    relaxation: ti.f32,
+    margin: ti.f32,
+    contact: ti.f32,
+) -> ti.f32:
+    """The substep of :func:`substep_colored` on a few CPU threads, with springs in blocks;
+    returns the neighbour-list check of :func:`lists_excess` for the next substep (m; > 0:
+    rebuild; 0 without cloth contact).
+
+    ``blocks`` (B+2,) of (first particle, first spring): block b owns particles
+    [blocks[b][0], blocks[b+1][0]) and springs [blocks[b][1], blocks[b+1][1]) joining
+    only them, in colour order; springs [blocks[B][1], blocks[B+1][1]) cross blocks. Each
+    iteration, one task per block projects its springs in order (serial Gauss-Seidel; no
+    two blocks share a particle), then one serial task the crossing springs: two barriers
+    instead of one per colour. A block task also starts the iteration for its particles.
+    """
+    inv_h2 = inv_h * inv_h
+    num_blocks = blocks.shape[0] - 2
+    for it in ti.static(range(iterations)):
+        ti.loop_config(block_dim=1)
+        for b in range(num_blocks):
+            for i in range(blocks[b][0], blocks[b + 1][0]):
+                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, inv_mass, enabled,
+                                 attach, attach_offset, handles, alpha, gravity, h)
+            for s in range(blocks[b][1], blocks[b + 1][1]):
+                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+        ti.loop_config(serialize=True)
+        for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
+            _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+        if ti.static(it >= contact_from):
+            _contact_pass(x, x_prev, w, dx, radius, friction_sqrt, nbr, nbr_count,
+                          relaxation)
+    n = x.shape[0]
+    ti.loop_config(block_dim=1)
+    for b in range(disp.shape[1]):
+        lo = vec3(1e30)
+        hi = vec3(-1e30)
+        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
+            _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, thickness,
+                             friction_sqrt, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                             num_colliders, inv_h)
+            if ti.static(contact_from < iterations):
+                lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
+        disp[0, b] = lo
+        disp[1, b] = hi
+    result = 0.0
+    if ti.static(contact_from < iterations):
+        result = _lists_excess(disp, build_box, excess, margin, contact)
+    return result

@@ -12,13 +12,15 @@ substeps with many iterations, at the same cost.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 
 import numpy as np
 import taichi as ti
 
 from taichi_garment import kernels
-from taichi_garment.model import MAX_GRIPPERS, Control, Model, State
+from taichi_garment.builder import ModelData
+from taichi_garment.model import MAX_GRIPPERS, Control, Model, State, _ndarray
 
 
 class SimulationDiverged(RuntimeError):
@@ -31,6 +33,21 @@ class SimulationDiverged(RuntimeError):
         self.step = step
 
 
+class SpringSchedule(enum.Enum):
+    """How the spring projections of one iteration are spread over threads.
+
+    COLORED: colour by colour, parallel within a colour (many threads: GPUs).
+    PARTITIONED: particles split into contiguous blocks, one serial Gauss-Seidel task per
+        block, then the few springs joining blocks (few CPU threads: two barriers per
+        iteration instead of one per colour).
+    AUTO: PARTITIONED on the CPU, COLORED elsewhere.
+    """
+
+    AUTO = "auto"
+    COLORED = "colored"
+    PARTITIONED = "partitioned"
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """Solver settings.
@@ -39,26 +56,41 @@ class SolverConfig:
         substeps: substeps per ``step`` call (frame).
         iterations: constraint iterations per substep.
         cloth_contact: cloth-cloth and self contact on/off (collider contact is always on).
+        contact_iterations: how many of the last iterations of a substep end with a
+            cloth contact pass (None: all).
         contact_margin: m, extra reach of the neighbour lists; they are rebuilt once per
             frame and whenever particles have moved relative to each other by more.
         contact_relaxation: over-relaxation of the averaged Jacobi contact pass.
         max_speed: m/s; a faster particle raises :class:`SimulationDiverged`.
         check_divergence: measure NaN and speed after every frame (one small readback).
+        spring_schedule: :class:`SpringSchedule` (or its value as a string).
     """
 
     substeps: int = 10
     iterations: int = 2
     cloth_contact: bool = True
+    contact_iterations: int | None = None
     contact_margin: float = 0.006
     contact_relaxation: float = 1.0
     max_speed: float = 40.0
     check_divergence: bool = True
+    spring_schedule: SpringSchedule = SpringSchedule.AUTO
 
     def __post_init__(self):
+        try:
+            object.__setattr__(self, "spring_schedule", SpringSchedule(self.spring_schedule))
+        except ValueError:
+            valid = ", ".join(m.value for m in SpringSchedule)
+            raise ValueError(f"spring_schedule must be one of {valid}") from None
         if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 200):
             raise ValueError("substeps must be an int in [1, 200]")
         if not (isinstance(self.iterations, int) and 1 <= self.iterations <= 50):
             raise ValueError("iterations must be an int in [1, 50]")
+        if self.contact_iterations is not None and not (
+            isinstance(self.contact_iterations, int)
+            and 1 <= self.contact_iterations <= self.iterations
+        ):
+            raise ValueError("contact_iterations must be None or an int in [1, iterations]")
         if not 0 < self.contact_margin < 0.1:
             raise ValueError("contact_margin must be in (0, 0.1) m")
         if not 0 < self.contact_relaxation <= 2:
@@ -91,24 +123,46 @@ class Solver:
         self._w = ti.ndarray(ti.f32, shape=n)
         self._dx = ti.ndarray(ti.math.vec3, shape=n)
         self._lam = ti.ndarray(ti.f32, shape=max(model.num_springs, 1))
-        buckets = 1 << max(10, int(math.ceil(math.log2(2 * n))))
+        buckets = 1 << max(10, int(math.ceil(math.log2(BUCKETS_PER_PARTICLE * n))))
         self._bucket_of = ti.ndarray(ti.i32, shape=n)
-        self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 1)
-        self._bucket_cursor = ti.ndarray(ti.i32, shape=buckets)
-        self._bucket_items = ti.ndarray(ti.i32, shape=n)
+        self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 2)
+        self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, kernels.NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         self._overflow = ti.ndarray(ti.i32, shape=1)
-        self._spread = ti.ndarray(
-            ti.math.vec3, shape=(2, (n + kernels.SPREAD_BLOCK - 1) // kernels.SPREAD_BLOCK)
-        )
+        blocks = (n + kernels.SPREAD_BLOCK - 1) // kernels.SPREAD_BLOCK
+        self._disp = ti.ndarray(ti.math.vec3, shape=(2, blocks))
+        self._build_box = ti.ndarray(ti.math.vec3, shape=(2, blocks))
+        self._excess = ti.ndarray(ti.f32, shape=blocks)
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
-        self._cell = 2.0 * model.max_contact_radius + self.config.contact_margin
+        # Query spheres reach r_i + max radius + margin <= CELLS_PER_REACH cells (a little
+        # less, so rounding never adds a row of cells to the scan).
+        reach = 2.0 * model.max_contact_radius + self.config.contact_margin
+        self._cell = reach * (1.0 + 1e-4) / CELLS_PER_REACH
         self.neighbor_builds = 0
         self._built_for = None
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
+        # Square roots of the friction coefficients: a pair's is the product of theirs.
+        self._friction_sqrt = _ndarray(np.sqrt(model.data.particle_friction), ti.f32, 2)
+        self.schedule = self._resolve_schedule()
+        if self.schedule is SpringSchedule.PARTITIONED:
+            threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
+            order, blocks = partition_springs(model.data, BLOCKS_PER_THREAD * threads)
+            d = model.data
+            params = np.stack([d.spring_rest_length, d.spring_compliance, d.spring_damping], 1)
+            self._pairs = _ndarray(d.spring_pairs[order], ti.i32, 2)
+            self._params = _ndarray(params[order], ti.f32, 3)
+            self._blocks = _ndarray(blocks, ti.i32, 2)
+            self.num_blocks = blocks.shape[0] - 2
+
+    def _resolve_schedule(self) -> SpringSchedule:
+        schedule = self.config.spring_schedule
+        if schedule is SpringSchedule.AUTO:
+            cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+            schedule = SpringSchedule.PARTITIONED if cpu else SpringSchedule.COLORED
+        return schedule
 
     # ------------------------------------------------------------------------------------
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
@@ -131,23 +185,45 @@ class Solver:
         # lists hold every contact, sorted, so a replay from a snapshot sums the same terms
         # in the same order and is bit-identical however the lists were built.
         key = (id(state_out), id(control), control.enabled_version)
+        contact_from = cfg.iterations
+        if cfg.cloth_contact:
+            contact_from -= cfg.contact_iterations or cfg.iterations
+        partitioned = self.schedule is SpringSchedule.PARTITIONED
+        contact = 2.0 * model.max_contact_radius
+        excess = 0.0
         for sub in range(cfg.substeps):
-            if cfg.cloth_contact and (
-                self._built_for != key
-                or kernels.displacement_spread(x, self._x_build, control.enabled_d, self._spread)
-                > cfg.contact_margin
-            ):
-                self._build_neighbors(x, control)
-                self._built_for = key
-            kernels.substep(
-                self._num_colors, cfg.iterations, cfg.cloth_contact, x, v, self._x_prev,
-                self._w, self._dx, self._lam, model.inv_mass_d, control.enabled_d,
-                control.attach_d, control.attach_offset_d, control.handle_d,
-                model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
-                model.radius_d, model.friction_d, self._nbr, self._nbr_count,
-                model.thickness_d, *colliders.args, colliders.num_colliders,
-                (sub + 1) / cfg.substeps, gravity, h, cfg.contact_relaxation,
-            )  # fmt: skip
+            if cfg.cloth_contact:
+                if self._built_for == key and (sub == 0 or not partitioned):
+                    # The partitioned substep returns the check for the next one; at a frame
+                    # start the state may have been set from outside since.
+                    excess = kernels.lists_excess(
+                        x, v, self._x_build, control.enabled_d, self._disp, self._build_box,
+                        self._excess, gravity, h, cfg.contact_margin, contact,
+                    )  # fmt: skip
+                if self._built_for != key or excess > 0.0:
+                    self._build_neighbors(x, control)
+                    self._built_for = key
+            alpha = (sub + 1) / cfg.substeps
+            if partitioned:
+                excess = kernels.substep_partitioned(
+                    cfg.iterations, contact_from, x, v, self._x_prev, self._w, self._dx,
+                    self._lam, model.inv_mass_d, control.enabled_d, control.attach_d,
+                    control.attach_offset_d, control.handle_d, self._pairs, self._params,
+                    self._blocks, model.radius_d, self._friction_sqrt, self._nbr, self._nbr_count,
+                    self._x_build, self._disp, self._build_box, self._excess, model.thickness_d,
+                    *colliders.args, colliders.num_colliders, alpha, gravity, h, 1.0 / h,
+                    cfg.contact_relaxation, cfg.contact_margin, contact,
+                )  # fmt: skip
+            else:
+                kernels.substep_colored(
+                    self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
+                    self._w, self._dx, self._lam, model.inv_mass_d, control.enabled_d,
+                    control.attach_d, control.attach_offset_d, control.handle_d,
+                    model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
+                    model.radius_d, self._friction_sqrt, self._nbr, self._nbr_count,
+                    model.thickness_d, *colliders.args, colliders.num_colliders,
+                    alpha, gravity, h, 1.0 / h, cfg.contact_relaxation,
+                )  # fmt: skip
         self.step_count += 1
         if cfg.check_divergence:
             self._check_divergence(state_out, control)
@@ -155,12 +231,12 @@ class Solver:
     def _build_neighbors(self, x, control: Control) -> None:
         m = self.model
         kernels.build_neighbors(
-            x, m.rest_d, m.radius_d, m.garment_d, control.enabled_d, m.excl_offsets_d,
-            m.excl_indices_d, self._bucket_of, self._bucket_start, self._bucket_cursor,
+            x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
+            m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
             self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
-            self._overflow, 1.0 / self._cell, self.config.contact_margin,
+            self._overflow, self._build_box, self._cell, self.config.contact_margin,
+            m.max_contact_radius,
         )  # fmt: skip
-        self._x_build.copy_from(x)
         self.neighbor_builds += 1
 
     def _check_divergence(self, state: State, control: Control) -> None:
@@ -203,4 +279,52 @@ class Solver:
         self._built_for = None
 
 
-__all__ = ["MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig"]
+CELLS_PER_REACH = 1
+BUCKETS_PER_PARTICLE = 2
+BLOCKS_PER_THREAD = 4
+MIN_BLOCK_SPRINGS = 2048
+MAX_CROSSING_FRACTION = 0.1
+
+
+def partition_springs(
+    data: ModelData, target_blocks: int, min_springs: int = MIN_BLOCK_SPRINGS,
+    max_crossing: float = MAX_CROSSING_FRACTION,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split particles into contiguous blocks for :attr:`SpringSchedule.PARTITIONED`.
+
+    Each garment gets blocks in proportion to its springs (at least ``min_springs`` each),
+    cut at spring-count quantiles of the particle index; a garment whose cuts would make
+    more than ``max_crossing`` of its springs cross blocks (an index order that is not
+    spatially coherent) stays one block. Returns ``order`` (S,): springs in schedule
+    order (block by block, then the crossing springs; colour order kept within each), and
+    ``blocks`` (B+2, 2) int32 of (first particle, first spring), see
+    :func:`kernels.substep_partitioned`.
+    """
+    pairs = data.spring_pairs.astype(np.int64)
+    n, total = data.num_particles, max(data.num_springs, 1)
+    low = pairs.min(axis=1) if pairs.size else np.zeros(0, np.int64)
+    cuts = [0]
+    for g in range(data.num_garments):
+        a, b = int(data.particle_offsets[g]), int(data.particle_offsets[g + 1])
+        mine = np.sort(low[(low >= a) & (low < b)])
+        k = max(1, min(round(target_blocks * mine.size / total), mine.size // min_springs))
+        inner = sorted({int(mine[(q * mine.size) // k]) for q in range(1, k)} - {a})
+        if inner:
+            edges = np.asarray([a, *inner, b])
+            sel = (low >= a) & (low < b)
+            side = np.searchsorted(edges, pairs[sel], side="right")
+            if np.mean(side[:, 0] != side[:, 1]) > max_crossing:
+                inner = []
+        cuts.extend([*inner, b])
+    cuts = np.asarray(cuts, dtype=np.int64)
+    num_blocks = cuts.shape[0] - 1
+    block_of = np.searchsorted(cuts, np.arange(n), side="right") - 1
+    bi, bj = block_of[pairs[:, 0]], block_of[pairs[:, 1]]
+    key = np.where(bi == bj, bi, num_blocks)
+    order = np.argsort(key, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=num_blocks + 1))])
+    blocks = np.stack([np.concatenate([cuts, [n]]), starts], axis=1).astype(np.int32)
+    return order, blocks
+
+
+__all__ = ["MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule"]
