@@ -327,4 +327,6 @@ def partition_springs(
     return order, blocks
 
 
-__all__ = ["MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule"]
+__all__ = [
+    "MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule",
+]  # fmt: skip
