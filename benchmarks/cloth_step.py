@@ -1,8 +1,11 @@
 """Cloth drop benchmark: 1, 5 and 10 sheets of 45 x 45 particles (0.5 m square, stacked
 5 cm apart) fall onto the floor at frame dt = 1/60 s, with cloth-cloth contact on and off.
 
-Prints wall seconds per simulated second, particle-substeps per second, and whether the
-stack ended without interpenetration. ``--json`` prints one JSON list instead.
+Prints wall (and process CPU) seconds per simulated second, particle-substeps per second,
+neighbour-list builds per frame, and whether the stack ended without interpenetration.
+CPU time tells the work apart from waiting on a machine shared with other jobs: when it
+is close to the wall time with several threads, the others were not running ours.
+``--json`` prints one JSON list instead.
 
     python benchmarks/cloth_step.py [--arch cpu] [--seconds 1.0] [--cloths 1 5 10] [--json]
 """
@@ -10,6 +13,7 @@ stack ended without interpenetration. ``--json`` prints one JSON list instead.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -40,16 +44,17 @@ def build(num_cloths: int, offset_xy: float = 0.04):
 def run_case(num_cloths: int, contact: bool, seconds: float, config: tg.SolverConfig) -> dict:
     model = build(num_cloths)
     state, control = model.state(), model.control()
-    cfg = tg.SolverConfig(**{**config.__dict__, "cloth_contact": contact})
+    cfg = dataclasses.replace(config, cloth_contact=contact)
     solver = tg.Solver(model, cfg)
     dt = 1.0 / 60.0
     solver.step(state, state, control, dt)  # compile and warm up
     frames = max(1, round(seconds * 60))
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(frames):
         solver.step(state, state, control, dt)
     state.positions()  # wait for the device
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     x = state.positions()
     sheets = [x[model.garment_slice(g)] for g in range(num_cloths)]
     thickness = 2 * float(model.data.contact_radius.mean())
@@ -62,6 +67,7 @@ def run_case(num_cloths: int, contact: bool, seconds: float, config: tg.SolverCo
         substeps=cfg.substeps,
         iterations=cfg.iterations,
         wall_s_per_sim_s=wall / sim,
+        cpu_s_per_sim_s=cpu / sim,
         particle_substeps_per_s=model.num_particles * cfg.substeps * frames / wall,
         min_gap_m=min_gap if num_cloths > 1 else None,
         contact_thickness_m=thickness,
@@ -80,12 +86,15 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=tg.SolverConfig().iterations)
     p.add_argument("--margin", type=float, default=tg.SolverConfig().contact_margin,
                    help="contact margin of the neighbour lists, m")
+    p.add_argument("--schedule", default="auto",
+                   help="spring schedule: auto | colored | partitioned")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     p.add_argument("--json", action="store_true", help="print one JSON list")
     args = p.parse_args(argv)
     arch = tg.init(args.arch, num_threads=args.threads)
     config = tg.SolverConfig(
-        substeps=args.substeps, iterations=args.iterations, contact_margin=args.margin
+        substeps=args.substeps, iterations=args.iterations, contact_margin=args.margin,
+        spring_schedule=args.schedule,
     )
     rows = []
     for n in args.cloths:
@@ -98,8 +107,9 @@ def main(argv=None) -> int:
                 print(
                     f"{n:2d} cloths {row['particles']:6d} particles contact={str(contact):5s} "
                     f"{row['substeps']} substeps x {row['iterations']} it: "
-                    f"{row['wall_s_per_sim_s']:6.2f} s wall / sim s, "
-                    f"{row['particle_substeps_per_s'] / 1e6:6.2f} M particle-substeps/s, "
+                    f"{row['wall_s_per_sim_s']:6.2f} s wall ({row['cpu_s_per_sim_s']:5.2f} s CPU) "
+                    f"/ sim s, {row['particle_substeps_per_s'] / 1e6:5.2f} M particle-substeps/s, "
+                    f"{row['neighbor_builds_per_frame']:4.2f} builds/frame, "
                     f"min gap {gap}, layers preserved {row['layers_preserved']}"
                 )
     if args.json:

@@ -1,8 +1,10 @@
 """Small Taichi kernels of the cloth solver. All arrays are ``ti.ndarray`` arguments.
 
 Determinism: every particle update is a gather (a particle reads its neighbours and
-writes only itself) or a per-colour spring projection (no two springs of a colour share a
-particle), so no float ``atomic_add`` decides a result and CPU replays are bit-identical.
+writes only itself), a per-colour spring projection (no two springs of a colour share a
+particle) or a serial pass over the springs of one block of particles (no two blocks
+share a particle), so no float ``atomic_add`` decides a result and CPU replays are
+bit-identical.
 """
 
 
@@ -12,8 +14,18 @@ from taichi_garment import colliders as _colliders
 
 vec3 = ti.math.vec3
 NEIGHBOR_CAPACITY = 32
-# Particles per block of the neighbour-list validity check (contiguous indices).
+# Particles per block of the neighbour-list validity check (contiguous indices). Per
+# block b, boxes[DISP_LO, b]..boxes[DISP_HI, b] bound the displacements (m) since the
+# last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] the positions (m) then.
 SPREAD_BLOCK = 256
+DISP_LO, DISP_HI, BUILD_LO, BUILD_HI = range(4)
+
+# Static per-particle properties, one vector each (fewer kernel arguments, ~7 us each per
+# launch): inverse mass 1/kg, contact radius m, collider thickness m, square roots of the
+# static and kinetic friction coefficients (a pair's coefficient is their product).
+PROP_INV_MASS, PROP_RADIUS, PROP_THICKNESS, PROP_MU_S, PROP_MU_K = range(5)
+Props = ti.types.vector(5, ti.f32)
+PropsArr = ti.types.ndarray(dtype=Props, ndim=1)
 
 Vec3Arr = ti.types.ndarray(dtype=vec3, ndim=1)
 Vec2Arr = ti.types.ndarray(dtype=ti.math.vec2, ndim=1)
@@ -27,7 +39,7 @@ Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
 @ti.func
 def _predict(
     i, x: ti.template(), v: ti.template(), x_prev: ti.template(), w: ti.template(),
-    inv_mass: ti.template(), enabled: ti.template(), attach: ti.template(),
+    props: ti.template(), enabled: ti.template(), attach: ti.template(),
     attach_offset: ti.template(), handles: ti.template(), alpha, gravity, h,
 ):
     """Explicit prediction x* = x + h v + h^2 g; a grasped particle follows its gripper
@@ -43,7 +55,7 @@ def _predict(
     else:
         v[i] = v[i] + gravity * h
         x[i] = x[i] + v[i] * h
-        w[i] = inv_mass[i]
+        w[i] = props[i][PROP_INV_MASS]
 
 
 @ti.func
@@ -54,8 +66,9 @@ def _project_spring(
     """XPBD projection of spring s (params[s] = rest length m, compliance m/N, damping 1/s).
 
     ``first``: the substep's first pass, which starts the multiplier from zero (so no
-    separate reset pass is needed) and damps the spring. ``inv_h2`` (1/s^2) comes from
-    the host: derived in the kernel, fast math would turn the products into divisions.
+    separate reset pass is needed) and damps the spring. ``inv_h2`` (1/s^2) is built from
+    the host's 1/h: derived from h in the kernel, fast math would turn its products into
+    divisions.
     """
     i = pairs[s][0]
     j = pairs[s][1]
@@ -88,12 +101,11 @@ def _project_spring(
 
 @ti.func
 def _gather_contact(
-    i, x: ti.template(), x_prev: ti.template(), w: ti.template(), radius: ti.template(),
-    friction_sqrt: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
+    i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
+    nbr: ti.template(), nbr_count: ti.template(),
 ):
     """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
-    the number of contacts. ``friction_sqrt`` (N,) holds the square roots of the
-    [static, kinetic] coefficients: a pair's coefficient is their geometric mean."""
+    the number of contacts; a pair's friction coefficients are the geometric means."""
     dx = vec3(0.0)
     count = 0
     wi = w[i]
@@ -101,13 +113,13 @@ def _gather_contact(
         # Hoisted loads: ndarrays may alias, so the compiler would reload them per neighbour.
         xi = x[i]
         step_i = xi - x_prev[i]
-        ri = radius[i]
-        fi = friction_sqrt[i]
+        pi = props[i]
+        ri = pi[PROP_RADIUS]
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             d = xi - x[j]
             dist2 = d.dot(d)
-            rest = ri + radius[j]
+            rest = ri + props[j][PROP_RADIUS]
             if dist2 < rest * rest and dist2 > 1e-18:
                 dist = ti.sqrt(dist2)
                 n = d * (1.0 / dist)
@@ -115,13 +127,14 @@ def _gather_contact(
                 rel = step_i - (x[j] - x_prev[j])
                 rel_t = rel - rel.dot(n) * n
                 slip2 = rel_t.dot(rel_t)
-                mu = fi * friction_sqrt[j]
+                pj = props[j]
                 scale = 1.0
                 # Static while the slip is below mu_s times the penetration, else reduced
                 # by mu_k times it.
-                limit = mu[0] * pen
+                limit = pi[PROP_MU_S] * pj[PROP_MU_S] * pen
                 if slip2 > limit * limit:
-                    scale = ti.min(1.0, mu[1] * pen / ti.sqrt(slip2))
+                    mu_k = pi[PROP_MU_K] * pj[PROP_MU_K]
+                    scale = ti.min(1.0, mu_k * pen / ti.sqrt(slip2))
                 dx += (wi / (wi + w[j])) * (pen * n - scale * rel_t)
                 count += 1
     return dx, count
@@ -132,6 +145,8 @@ def measure_particles(
     x: Vec3Arr, v: Vec3Arr, garment: IArr, enabled: IArr, out: ti.types.ndarray(ndim=2)
 ):
     """Per garment: out[g,0] = max speed (m/s), out[g,1] = count of non-finite values."""
+    # Serial: a parallel pass over a few garments costs more (a thread wake-up) than it does.
+    ti.loop_config(serialize=True)
     for g in range(out.shape[0]):
         out[g, 0] = 0.0
         out[g, 1] = 0.0
@@ -215,14 +230,17 @@ def _insert_sorted(i, j, count, nbr: ti.template(), overflow: ti.template()):
     """Insert j into the sorted list nbr[i, :count]; returns the new count.
 
     When full, the lowest indices are kept (independent of the order candidates come in).
-    A candidate can come twice (two columns may share a bucket group): kept once.
+    A candidate can come twice (two runs of cells may hash to one bucket group): kept once.
     """
     k = count
     while k > 0:
         if nbr[i, k - 1] <= j:
             break
         k -= 1
-    if not (k > 0 and nbr[i, k - 1] == j):
+    duplicate = False
+    if k > 0:
+        duplicate = nbr[i, k - 1] == j
+    if not duplicate:
         full = count == NEIGHBOR_CAPACITY
         if full:
             ti.atomic_add(overflow[0], 1)
@@ -257,6 +275,97 @@ def _scan_run(
     return count
 
 
+@ti.func
+def _sort_by_bucket(
+    x: ti.template(), radius: ti.template(), garment: ti.template(), enabled: ti.template(),
+    bucket_of: ti.template(), bucket_start: ti.template(), bucket_items: ti.template(),
+    bucket_points: ti.template(), inv_cell, mask,
+):
+    """Counting sort of the enabled particles by bucket, serial: a few passes over small
+    arrays cost less than the barriers of a parallel sort, and slots come out in particle
+    order. Bucket b then holds slots [bucket_start[b], bucket_start[b + 1])."""
+    ti.loop_config(serialize=True)
+    for b in range(mask + 3):
+        bucket_start[b] = 0
+    ti.loop_config(serialize=True)
+    for i in range(x.shape[0]):
+        b = -1
+        if enabled[i] != 0:
+            b = _bucket(_cell_of(x[i], inv_cell), mask)
+            bucket_start[b + 2] = bucket_start[b + 2] + 1
+        bucket_of[i] = b
+    ti.loop_config(serialize=True)
+    for b in range(2, mask + 3):
+        bucket_start[b] = bucket_start[b] + bucket_start[b - 1]
+    ti.loop_config(serialize=True)
+    for i in range(x.shape[0]):
+        # Here bucket_start[b + 1] is the next free slot of bucket b.
+        b = bucket_of[i]
+        if b >= 0:
+            slot = bucket_start[b + 1]
+            bucket_start[b + 1] = slot + 1
+            bucket_items[slot] = ti.math.ivec2(i, garment[i])
+            # A bucket-ordered copy of (position, radius): scans read contiguous memory.
+            bucket_points[slot] = ti.math.vec4(x[i][0], x[i][1], x[i][2], radius[i])
+
+
+@ti.func
+def _find_partners(
+    i, x: ti.template(), rest: ti.template(), radius: ti.template(), garment: ti.template(),
+    excl_offsets: ti.template(), excl_indices: ti.template(), bucket_start: ti.template(),
+    bucket_items: ti.template(), bucket_points: ti.template(), nbr: ti.template(),
+    overflow: ti.template(), cell, margin, max_radius, mask,
+):
+    """Fill nbr[i] with the partners of enabled particle i; returns their count.
+
+    Scans the rows of cells (along x) within r_i + ``max_radius`` + ``margin`` m of x_i,
+    each only over the cells its part of the query sphere crosses."""
+    inv_cell = 1.0 / cell
+    xi = x[i]
+    ri = radius[i]
+    gi = garment[i]
+    ci = _cell_of(xi, inv_cell)
+    search = ri + max_radius + margin
+    span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
+    count = 0
+    for dz in range(-span, span + 1):
+        gz = _gap_to_cell(xi[2], ci[2] + dz, cell)
+        for dy in range(-span, span + 1):
+            gy = _gap_to_cell(xi[1], ci[1] + dy, cell)
+            left2 = search * search - gy * gy - gz * gz
+            if left2 > 0.0:
+                half = ti.sqrt(left2)
+                cx = ti.cast(ti.floor((xi[0] - half) * inv_cell), ti.i32)
+                last = ti.cast(ti.floor((xi[0] + half) * inv_cell), ti.i32)
+                # Runs of cells that stay within one bucket group: contiguous slots.
+                while cx <= last:
+                    run_end = ti.min(last, cx | (ROW_BUCKETS - 1))
+                    b0 = _bucket(ti.Vector([cx, ci[1] + dy, ci[2] + dz]), mask)
+                    count = _scan_run(
+                        i, xi, ri, gi, count, bucket_start[b0],
+                        bucket_start[b0 + run_end - cx + 1], margin, bucket_items,
+                        bucket_points, rest, excl_offsets, excl_indices, nbr, overflow,
+                    )  # fmt: skip
+                    cx = run_end + 1
+    return count
+
+
+@ti.func
+def _measure_positions(x: ti.template(), enabled: ti.template(), boxes: ti.template()):
+    """The BUILD boxes (m) of the enabled positions of each block of particles."""
+    n = x.shape[0]
+    ti.loop_config(block_dim=1)
+    for b in range(boxes.shape[1]):
+        lo = vec3(1e30)
+        hi = vec3(-1e30)
+        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
+            if enabled[i] != 0:
+                lo = ti.min(lo, x[i])
+                hi = ti.max(hi, x[i])
+        boxes[BUILD_LO, b] = lo
+        boxes[BUILD_HI, b] = hi
+
+
 @ti.kernel
 def build_neighbors(
     x: Vec3Arr,
@@ -274,7 +383,7 @@ def build_neighbors(
     nbr: IArr2,
     nbr_count: IArr,
     overflow: IArr,
-    build_box: Vec3Arr2,
+    boxes: Vec3Arr2,
     cell: ti.f32,
     margin: ti.f32,
     max_radius: ti.f32,
@@ -282,83 +391,28 @@ def build_neighbors(
     """Spatial-hash neighbour lists: for each enabled particle i, the (up to
     NEIGHBOR_CAPACITY) lowest-index enabled particles j that may collide with it and lie
     within r_i + r_j + ``margin`` m; records x_build = x (N,3) m and the boxes of enabled
-    positions per block of SPREAD_BLOCK particles, build_box (2, ceil(N / SPREAD_BLOCK)),
+    positions per block of SPREAD_BLOCK particles in ``boxes`` (4, ceil(N / SPREAD_BLOCK))
     for the validity check of :func:`lists_excess`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
-    radius m). A query sphere of radius r_i + ``max_radius`` + ``margin`` spans at most
-    ceil(radius / ``cell``) cells to each side. Lists are kept sorted by index, so they do
-    not depend on the order candidates are visited in: deterministic.
+    radius m); ``cell`` m >= 2 ``max_radius`` + ``margin`` keeps each scan to 3 x 3 rows.
+    Lists are kept sorted by index, so they do not depend on the order candidates are
+    visited in: deterministic.
     """
     mask = bucket_start.shape[0] - 3
-    inv_cell = 1.0 / cell
     overflow[0] = 0
-    # Counting sort of particles by bucket, serial: a few passes over small arrays cost less
-    # than the barriers of a parallel sort, and slots come out in particle order.
-    ti.loop_config(serialize=True)
-    for b in range(mask + 3):
-        bucket_start[b] = 0
-    ti.loop_config(serialize=True)
-    for i in range(x.shape[0]):
-        b = -1
-        if enabled[i] != 0:
-            b = _bucket(_cell_of(x[i], inv_cell), mask)
-            bucket_start[b + 2] = bucket_start[b + 2] + 1
-        bucket_of[i] = b
-    ti.loop_config(serialize=True)
-    for b in range(2, mask + 3):
-        bucket_start[b] = bucket_start[b] + bucket_start[b - 1]
-    ti.loop_config(serialize=True)
-    for i in range(x.shape[0]):
-        # bucket_start[b + 1] is the next free slot of bucket b; once all are placed,
-        # bucket b holds slots [bucket_start[b], bucket_start[b + 1]).
-        b = bucket_of[i]
-        if b >= 0:
-            slot = bucket_start[b + 1]
-            bucket_start[b + 1] = slot + 1
-            bucket_items[slot] = ti.math.ivec2(i, garment[i])
-            bucket_points[slot] = ti.math.vec4(x[i][0], x[i][1], x[i][2], radius[i])
+    _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
+                    bucket_points, 1.0 / cell, mask)
     for i in x:
         x_build[i] = x[i]
         count = 0
         if enabled[i] != 0:
-            xi = x[i]
-            ri = radius[i]
-            gi = garment[i]
-            ci = _cell_of(xi, inv_cell)
-            search = ri + max_radius + margin
-            span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
-            for dz in range(-span, span + 1):
-                gz = _gap_to_cell(xi[2], ci[2] + dz, cell)
-                for dy in range(-span, span + 1):
-                    gy = _gap_to_cell(xi[1], ci[1] + dy, cell)
-                    left2 = search * search - gy * gy - gz * gz
-                    if left2 > 0.0:
-                        # This row's cells within reach, as runs that stay in a bucket group.
-                        half = ti.sqrt(left2)
-                        cx = ti.cast(ti.floor((xi[0] - half) * inv_cell), ti.i32)
-                        last = ti.cast(ti.floor((xi[0] + half) * inv_cell), ti.i32)
-                        while cx <= last:
-                            run_end = ti.min(last, cx | (ROW_BUCKETS - 1))
-                            b0 = _bucket(ti.Vector([cx, ci[1] + dy, ci[2] + dz]), mask)
-                            count = _scan_run(
-                                i, xi, ri, gi, count, bucket_start[b0],
-                                bucket_start[b0 + run_end - cx + 1], margin, bucket_items,
-                                bucket_points, rest, excl_offsets, excl_indices, nbr, overflow,
-                            )  # fmt: skip
-                            cx = run_end + 1
+            count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
+                                   bucket_start, bucket_items, bucket_points, nbr, overflow,
+                                   cell, margin, max_radius, mask)
         nbr_count[i] = count
-    n = x.shape[0]
-    for b in range(build_box.shape[1]):
-        lo = vec3(1e30)
-        hi = vec3(-1e30)
-        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            if enabled[i] != 0:
-                lo = ti.min(lo, x[i])
-                hi = ti.max(hi, x[i])
-        build_box[0, b] = lo
-        build_box[1, b] = hi
+    _measure_positions(x, enabled, boxes)
 
 
 @ti.func
@@ -383,112 +437,121 @@ def _box_gap(lo_a, hi_a, lo_b, hi_b):
 
 
 @ti.func
-def _lists_excess(
-    disp: ti.template(), build_box: ti.template(), excess: ti.template(), margin, contact,
-):
-    """How far (m) the neighbour lists are from missing a contact; > 0: rebuild them.
+def _lists_excess(boxes: ti.template(), margin, contact):
+    """Whether the neighbour lists may miss a contact: the excess (m) of the first pair of
+    blocks found that may, else a value <= 0.
 
-    For blocks a, b of particles, with boxes of displacement since the build disp[:, a]
-    and of position at the build build_box[:, a]: particles i of a and j of b have closed
+    For blocks a, b of particles, with boxes of displacement since the build and of
+    position at the build (see SPREAD_BLOCK): particles i of a and j of b have closed
     in by at most ``bound``, the diagonal of the box of d_i - d_j. A pair missing from
     the lists was at least max(contact + ``margin``, gap(a, b)) m apart, so it cannot be
     in contact (closer than ``contact`` m, the largest contact distance) while ``bound``
-    <= max(margin, gap - contact). Far-apart blocks thus never force a rebuild. Per-block
-    maxima, then over blocks: deterministic.
+    <= max(margin, gap - contact): far-apart blocks never force a rebuild. Serial passes
+    that stop at the first offending pair (a parallel one would cost a thread wake-up per
+    substep); deterministic.
     """
-    nb = disp.shape[1]
-    ti.loop_config(block_dim=1)
-    for a in range(nb):
-        worst = -1e30
-        if disp[0, a][0] <= disp[1, a][0]:
-            for b in range(a, nb):
-                if disp[0, b][0] <= disp[1, b][0]:
-                    bound = ti.max(disp[1, a] - disp[0, b], disp[1, b] - disp[0, a]).norm()
-                    gap = _box_gap(build_box[0, a], build_box[1, a], build_box[0, b],
-                                   build_box[1, b])
-                    worst = ti.max(worst, bound - ti.max(margin, gap - contact))
-        excess[a] = worst
-    result = -1e30
+    nb = boxes.shape[1]
+    lo = vec3(1e30)
+    hi = vec3(-1e30)
     ti.loop_config(serialize=True)
     for a in range(nb):
-        result = ti.max(result, excess[a])
-    return result
+        lo = ti.min(lo, boxes[DISP_LO, a])
+        hi = ti.max(hi, boxes[DISP_HI, a])
+    # The box of all displacements bounds every pair: within the margin (a settled
+    # scene), the pairs need no look.
+    found = -margin
+    if lo[0] <= hi[0]:
+        found = ti.min(0.0, (hi - lo).norm() - margin)
+    ti.loop_config(serialize=True)
+    for a in range(nb):
+        if found == 0.0 and boxes[DISP_LO, a][0] <= boxes[DISP_HI, a][0]:
+            for b in range(a, nb):
+                if boxes[DISP_LO, b][0] <= boxes[DISP_HI, b][0]:
+                    bound = ti.max(boxes[DISP_HI, a] - boxes[DISP_LO, b],
+                                   boxes[DISP_HI, b] - boxes[DISP_LO, a]).norm()
+                    if bound > margin:
+                        gap = _box_gap(boxes[BUILD_LO, a], boxes[BUILD_HI, a],
+                                       boxes[BUILD_LO, b], boxes[BUILD_HI, b])
+                        excess = bound - ti.max(margin, gap - contact)
+                        if excess > 0.0:
+                            found = excess
+                            break
+    return found
 
 
 @ti.func
 def _measure_displacements(
     x: ti.template(), v: ti.template(), x_build: ti.template(), enabled: ti.template(),
-    disp: ti.template(), gravity, h,
+    boxes: ti.template(), gravity, h,
 ):
-    """disp[:, b] = box of the displacements of block b (see :func:`_add_displacement`)."""
+    """The DISP boxes of each block of particles (see :func:`_add_displacement`)."""
     n = x.shape[0]
     ti.loop_config(block_dim=1)
-    for b in range(disp.shape[1]):
+    for b in range(boxes.shape[1]):
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
             lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
-        disp[0, b] = lo
-        disp[1, b] = hi
+        boxes[DISP_LO, b] = lo
+        boxes[DISP_HI, b] = hi
 
 
 @ti.kernel
 def lists_excess(
-    x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, disp: Vec3Arr2,
-    build_box: Vec3Arr2, excess: FArr, gravity: vec3, h: ti.f32, margin: ti.f32,
-    contact: ti.f32,
+    x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, boxes: Vec3Arr2, gx: ti.f32,
+    gy: ti.f32, gz: ti.f32, h: ti.f32, margin: ti.f32, contact: ti.f32,
 ) -> ti.f32:
     """The check of :func:`_lists_excess` (m; > 0: rebuild) for the current state.
 
-    ``disp`` and ``build_box`` (2, ceil(N / SPREAD_BLOCK)) vec3, ``excess`` (ceil(N /
-    SPREAD_BLOCK),) scratch; ``contact`` m is twice the largest contact radius.
+    ``boxes`` (4, ceil(N / SPREAD_BLOCK)) vec3 (see SPREAD_BLOCK); gravity (gx, gy, gz)
+    m/s^2; ``contact`` m is twice the largest contact radius.
     """
-    _measure_displacements(x, v, x_build, enabled, disp, gravity, h)
-    return _lists_excess(disp, build_box, excess, margin, contact)
+    _measure_displacements(x, v, x_build, enabled, boxes, vec3(gx, gy, gz), h)
+    return _lists_excess(boxes, margin, contact)
 
 
 @ti.func
 def _collide(
-    i, x: ti.template(), x_prev: ti.template(), w: ti.template(), thickness: ti.template(),
-    friction_sqrt: ti.template(), ops: ti.template(), prim_i: ti.template(),
-    prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(),
-    num_colliders,
+    i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
+    ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
+    coll_i: ti.template(), coll_f: ti.template(), num_colliders,
 ):
     """Keep particle i ``thickness`` m outside every SDF collider, with Coulomb friction:
     this substep's tangential slip is cancelled while below mu_s times the penetration
     (static), else reduced by mu_k times it (kinetic); a coefficient is the geometric mean
-    of the collider's and the cloth's (``friction_sqrt``: square roots, see
-    :func:`_gather_contact`)."""
+    of the collider's and the cloth's."""
     if w[i] > 0.0:
+        pi = props[i]
+        thickness = pi[PROP_THICKNESS]
         for c in range(num_colliders):
-            if _colliders.aabb_distance(c, x[i], coll_f) <= thickness[i]:
+            if _colliders.aabb_distance(c, x[i], coll_f) <= thickness:
                 sd = _colliders.eval_collider(c, x[i], ops, prim_i, prim_f, grid, coll_i)
-                pen = thickness[i] - sd[0]
+                pen = thickness - sd[0]
                 if pen > 0.0:
                     n = ti.Vector([sd[1], sd[2], sd[3]])
                     xi = x[i] + pen * n
                     rel = xi - x_prev[i]
                     rel_t = rel - rel.dot(n) * n
                     slip2 = rel_t.dot(rel_t)
-                    fi = friction_sqrt[i]
-                    limit = ti.sqrt(coll_f[c, 0]) * fi[0] * pen
+                    limit = ti.sqrt(coll_f[c, 0]) * pi[PROP_MU_S] * pen
                     scale = 1.0
                     if slip2 > limit * limit:
-                        scale = ti.min(1.0, ti.sqrt(coll_f[c, 1]) * fi[1] * pen / ti.sqrt(slip2))
+                        mu_k = ti.sqrt(coll_f[c, 1]) * pi[PROP_MU_K]
+                        scale = ti.min(1.0, mu_k * pen / ti.sqrt(slip2))
                     x[i] = xi - scale * rel_t
 
 
 @ti.func
 def _begin_iteration(
     i, it: ti.template(), contact_from: ti.template(), x: ti.template(), v: ti.template(),
-    x_prev: ti.template(), w: ti.template(), dx: ti.template(), inv_mass: ti.template(),
+    x_prev: ti.template(), w: ti.template(), dx: ti.template(), props: ti.template(),
     enabled: ti.template(), attach: ti.template(), attach_offset: ti.template(),
     handles: ti.template(), alpha, gravity, h,
 ):
     """Particle i's share of an iteration start: the prediction in the first iteration,
     else the contact correction (m) of the previous iteration's Jacobi pass, if it had one."""
     if ti.static(it == 0):
-        _predict(i, x, v, x_prev, w, inv_mass, enabled, attach, attach_offset, handles,
+        _predict(i, x, v, x_prev, w, props, enabled, attach, attach_offset, handles,
                  alpha, gravity, h)
     elif ti.static(it - 1 >= contact_from):
         x[i] = x[i] + dx[i]
@@ -497,28 +560,26 @@ def _begin_iteration(
 @ti.func
 def _finish_particle(
     i, with_contact: ti.template(), x: ti.template(), v: ti.template(), x_prev: ti.template(),
-    w: ti.template(), dx: ti.template(), thickness: ti.template(),
-    friction_sqrt: ti.template(), ops: ti.template(), prim_i: ti.template(),
-    prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(),
-    num_colliders, inv_h,
+    w: ti.template(), dx: ti.template(), props: ti.template(), ops: ti.template(),
+    prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(),
+    coll_f: ti.template(), num_colliders, inv_h,
 ):
     """Last contact correction, collider push-out with friction, v = (x - x_prev) / h."""
     if ti.static(with_contact):
         x[i] = x[i] + dx[i]
-    _collide(i, x, x_prev, w, thickness, friction_sqrt, ops, prim_i, prim_f, grid, coll_i,
-             coll_f, num_colliders)
+    _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
+             num_colliders)
     v[i] = (x[i] - x_prev[i]) * inv_h
 
 
 @ti.func
 def _contact_pass(
     x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
-    radius: ti.template(), friction_sqrt: ti.template(), nbr: ti.template(),
-    nbr_count: ti.template(), relaxation,
+    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), relaxation,
 ):
     """Averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase."""
     for i in x:
-        corr, count = _gather_contact(i, x, x_prev, w, radius, friction_sqrt, nbr, nbr_count)
+        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count)
         dx[i] = corr * (relaxation / ti.max(count, 1))
 
 
@@ -533,7 +594,7 @@ def substep_colored(
     w: FArr,
     dx: Vec3Arr,
     lam: FArr,
-    inv_mass: FArr,
+    props: PropsArr,
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
@@ -541,11 +602,8 @@ def substep_colored(
     pairs: IVec2Arr,
     params: Vec3Arr,
     color_offsets: IArr,
-    radius: FArr,
-    friction_sqrt: Vec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
-    thickness: FArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -554,7 +612,9 @@ def substep_colored(
     coll_f: ti.types.ndarray(),
     num_colliders: ti.i32,
     alpha: ti.f32,
-    gravity: vec3,
+    gx: ti.f32,
+    gy: ti.f32,
+    gz: ti.f32,
     h: ti.f32,
     inv_h: ti.f32,
     relaxation: ti.f32,
@@ -567,23 +627,25 @@ def substep_colored(
        ``contact_from`` on (``iterations``: never), cloth-cloth contact as an averaged
        Jacobi pass over the neighbour lists;
     3. push particles out of the colliders with friction; v = (x - x_prev) / h.
+
+    Gravity comes as three scalars (gx, gy, gz) m/s^2: a vector argument costs ~25 us
+    per launch in Taichi's Python layer, an ndarray ~7 us, a scalar ~1.5 us.
     """
     inv_h2 = inv_h * inv_h
+    gravity = vec3(gx, gy, gz)
     for it in ti.static(range(iterations)):
         if ti.static(it == 0 or it - 1 >= contact_from):
             for i in x:
-                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, inv_mass, enabled,
+                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, props, enabled,
                                  attach, attach_offset, handles, alpha, gravity, h)
         for c in ti.static(range(num_colors)):
             for s in range(color_offsets[c], color_offsets[c + 1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
         if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, radius, friction_sqrt, nbr, nbr_count,
-                          relaxation)
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
     for i in x:
-        _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, thickness,
-                         friction_sqrt, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders,
-                         inv_h)
+        _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, props, ops,
+                         prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
 
 
 @ti.kernel
@@ -596,7 +658,7 @@ def substep_partitioned(
     w: FArr,
     dx: Vec3Arr,
     lam: FArr,
-    inv_mass: FArr,
+    props: PropsArr,
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
@@ -604,15 +666,10 @@ def substep_partitioned(
     pairs: IVec2Arr,
     params: Vec3Arr,
     blocks: IVec2Arr,
-    radius: FArr,
-    friction_sqrt: Vec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
     x_build: Vec3Arr,
-    disp: Vec3Arr2,
-    build_box: Vec3Arr2,
-    excess: FArr,
-    thickness: FArr,
+    boxes: Vec3Arr2,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -621,7 +678,9 @@ def substep_partitioned(
     coll_f: ti.types.ndarray(),
     num_colliders: ti.i32,
     alpha: ti.f32,
-    gravity: vec3,
+    gx: ti.f32,
+    gy: ti.f32,
+    gz: ti.f32,
     h: ti.f32,
     inv_h: ti.f32,
     relaxation: ti.f32,
@@ -640,12 +699,13 @@ def substep_partitioned(
     instead of one per colour. A block task also starts the iteration for its particles.
     """
     inv_h2 = inv_h * inv_h
+    gravity = vec3(gx, gy, gz)
     num_blocks = blocks.shape[0] - 2
     for it in ti.static(range(iterations)):
         ti.loop_config(block_dim=1)
         for b in range(num_blocks):
             for i in range(blocks[b][0], blocks[b + 1][0]):
-                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, inv_mass, enabled,
+                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, props, enabled,
                                  attach, attach_offset, handles, alpha, gravity, h)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
@@ -653,22 +713,20 @@ def substep_partitioned(
         for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
             _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
         if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, radius, friction_sqrt, nbr, nbr_count,
-                          relaxation)
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
     n = x.shape[0]
     ti.loop_config(block_dim=1)
-    for b in range(disp.shape[1]):
+    for b in range(boxes.shape[1]):
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, thickness,
-                             friction_sqrt, ops, prim_i, prim_f, grid, coll_i, coll_f,
-                             num_colliders, inv_h)
+            _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, props, ops,
+                             prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
             if ti.static(contact_from < iterations):
                 lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
-        disp[0, b] = lo
-        disp[1, b] = hi
+        boxes[DISP_LO, b] = lo
+        boxes[DISP_HI, b] = hi
     result = 0.0
     if ti.static(contact_from < iterations):
-        result = _lists_excess(disp, build_box, excess, margin, contact)
+        result = _lists_excess(boxes, margin, contact)
     return result

@@ -2,11 +2,15 @@
 
 Scheme: XPBD with small steps (Macklin et al. 2019). Each frame of ``dt`` s is split into
 ``substeps``; each substep predicts positions under gravity, projects the spring
-constraints colour by colour (Gauss-Seidel) interleaved with averaged Jacobi cloth-cloth
-contact for ``iterations`` rounds, pushes particles out of the SDF colliders with Coulomb
-friction, derives velocities from the position change and damps relative motion along
-springs. Many small substeps with few iterations converge stiff cloth faster than few
-substeps with many iterations, at the same cost.
+constraints (Gauss-Seidel: colour by colour on many threads, block by block on a few, see
+:class:`SpringSchedule`) interleaved with averaged Jacobi cloth-cloth contact for
+``iterations`` rounds, pushes particles out of the SDF colliders with Coulomb friction,
+derives velocities from the position change and damps relative motion along springs.
+Many small substeps with few iterations converge stiff cloth faster than few substeps
+with many iterations, at the same cost. Each substep is one kernel launch.
+
+Cloth contact reads neighbour lists built with a margin and rebuilt only when particles
+near each other may have closed in by more than it (see :func:`kernels.lists_excess`).
 """
 
 from __future__ import annotations
@@ -37,9 +41,11 @@ class SpringSchedule(enum.Enum):
     """How the spring projections of one iteration are spread over threads.
 
     COLORED: colour by colour, parallel within a colour (many threads: GPUs).
-    PARTITIONED: particles split into contiguous blocks, one serial Gauss-Seidel task per
-        block, then the few springs joining blocks (few CPU threads: two barriers per
-        iteration instead of one per colour).
+    PARTITIONED: particles split into contiguous blocks (about BLOCKS_PER_THREAD per CPU
+        thread, so results depend on the thread count), one serial Gauss-Seidel task per
+        block, then one for the few springs joining blocks: two barriers per iteration
+        instead of one per colour (few CPU threads). Uses the Model's springs as they
+        were when the Solver was made.
     AUTO: PARTITIONED on the CPU, COLORED elsewhere.
     """
 
@@ -57,9 +63,10 @@ class SolverConfig:
         iterations: constraint iterations per substep.
         cloth_contact: cloth-cloth and self contact on/off (collider contact is always on).
         contact_iterations: how many of the last iterations of a substep end with a
-            cloth contact pass (None: all).
-        contact_margin: m, extra reach of the neighbour lists; they are rebuilt once per
-            frame and whenever particles have moved relative to each other by more.
+            cloth contact pass (None: all). Fewer is faster, but dense stacks need all:
+            10 dropped sheets interpenetrate with 1 of 2.
+        contact_margin: m, extra reach of the neighbour lists; they are rebuilt whenever
+            particles near each other may have closed in by more.
         contact_relaxation: over-relaxation of the averaged Jacobi contact pass.
         max_speed: m/s; a faster particle raises :class:`SimulationDiverged`.
         check_divergence: measure NaN and speed after every frame (one small readback).
@@ -123,7 +130,7 @@ class Solver:
         self._w = ti.ndarray(ti.f32, shape=n)
         self._dx = ti.ndarray(ti.math.vec3, shape=n)
         self._lam = ti.ndarray(ti.f32, shape=max(model.num_springs, 1))
-        buckets = 1 << max(10, int(math.ceil(math.log2(BUCKETS_PER_PARTICLE * n))))
+        buckets = 1 << max(10, int(math.ceil(math.log2(2 * n))))
         self._bucket_of = ti.ndarray(ti.i32, shape=n)
         self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 2)
         self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
@@ -132,20 +139,23 @@ class Solver:
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         self._overflow = ti.ndarray(ti.i32, shape=1)
         blocks = (n + kernels.SPREAD_BLOCK - 1) // kernels.SPREAD_BLOCK
-        self._disp = ti.ndarray(ti.math.vec3, shape=(2, blocks))
-        self._build_box = ti.ndarray(ti.math.vec3, shape=(2, blocks))
-        self._excess = ti.ndarray(ti.f32, shape=blocks)
+        self._boxes = ti.ndarray(ti.math.vec3, shape=(4, blocks))
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
-        # Query spheres reach r_i + max radius + margin <= CELLS_PER_REACH cells (a little
-        # less, so rounding never adds a row of cells to the scan).
+        # Query spheres reach r_i + max radius + margin <= one cell (a little less, so
+        # rounding never adds a row of cells to the scan; finer cells cost more per row
+        # than they save in candidates).
         reach = 2.0 * model.max_contact_radius + self.config.contact_margin
-        self._cell = reach * (1.0 + 1e-4) / CELLS_PER_REACH
+        self._cell = reach * (1.0 + 1e-4)
         self.neighbor_builds = 0
         self._built_for = None
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
-        # Square roots of the friction coefficients: a pair's is the product of theirs.
-        self._friction_sqrt = _ndarray(np.sqrt(model.data.particle_friction), ti.f32, 2)
+        # The Model's static per-particle arrays in one (see kernels.Props).
+        props = np.column_stack([
+            model.inv_mass_d.to_numpy()[:n], model.radius_d.to_numpy()[:n],
+            model.thickness_d.to_numpy()[:n], np.sqrt(model.friction_d.to_numpy()[:n]),
+        ])  # fmt: skip
+        self._props = _ndarray(props, ti.f32, kernels.Props.n)
         self.schedule = self._resolve_schedule()
         if self.schedule is SpringSchedule.PARTITIONED:
             threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
@@ -155,7 +165,6 @@ class Solver:
             self._pairs = _ndarray(d.spring_pairs[order], ti.i32, 2)
             self._params = _ndarray(params[order], ti.f32, 3)
             self._blocks = _ndarray(blocks, ti.i32, 2)
-            self.num_blocks = blocks.shape[0] - 2
 
     def _resolve_schedule(self) -> SpringSchedule:
         schedule = self.config.spring_schedule
@@ -175,15 +184,18 @@ class Solver:
             state_out.assign(state_in)
         cfg = self.config
         control.sync()
-        control.handle_d.from_numpy(control.advance(dt))
+        handles = control.advance(dt)
+        if control.grippers:  # else no particle is attached: the kernels never read them
+            control.handle_d.from_numpy(handles)
         x, v = state_out.x, state_out.v
         h = dt / cfg.substeps
-        gravity = ti.math.vec3(*model.gravity)
+        gx, gy, gz = model.gravity
         colliders = model.colliders
-        # Lists stay valid while no two particles can have closed in by more than the margin;
-        # a restore, another state or a change of enabled garments invalidates them. Valid
-        # lists hold every contact, sorted, so a replay from a snapshot sums the same terms
-        # in the same order and is bit-identical however the lists were built.
+        # Lists stay valid while no two particles near each other can have closed in by
+        # more than the margin by the next substep's contact passes (checked on where a
+        # free substep takes them); a restore, another state or a change of enabled
+        # garments invalidates them. Valid lists hold every contact, sorted, so a replay
+        # from a snapshot sums the same terms in the same order however they were built.
         key = (id(state_out), id(control), control.enabled_version)
         contact_from = cfg.iterations
         if cfg.cloth_contact:
@@ -197,8 +209,8 @@ class Solver:
                     # The partitioned substep returns the check for the next one; at a frame
                     # start the state may have been set from outside since.
                     excess = kernels.lists_excess(
-                        x, v, self._x_build, control.enabled_d, self._disp, self._build_box,
-                        self._excess, gravity, h, cfg.contact_margin, contact,
+                        x, v, self._x_build, control.enabled_d, self._boxes, gx, gy, gz, h,
+                        cfg.contact_margin, contact,
                     )  # fmt: skip
                 if self._built_for != key or excess > 0.0:
                     self._build_neighbors(x, control)
@@ -207,22 +219,20 @@ class Solver:
             if partitioned:
                 excess = kernels.substep_partitioned(
                     cfg.iterations, contact_from, x, v, self._x_prev, self._w, self._dx,
-                    self._lam, model.inv_mass_d, control.enabled_d, control.attach_d,
+                    self._lam, self._props, control.enabled_d, control.attach_d,
                     control.attach_offset_d, control.handle_d, self._pairs, self._params,
-                    self._blocks, model.radius_d, self._friction_sqrt, self._nbr, self._nbr_count,
-                    self._x_build, self._disp, self._build_box, self._excess, model.thickness_d,
-                    *colliders.args, colliders.num_colliders, alpha, gravity, h, 1.0 / h,
+                    self._blocks, self._nbr, self._nbr_count, self._x_build, self._boxes,
+                    *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
                     cfg.contact_relaxation, cfg.contact_margin, contact,
                 )  # fmt: skip
             else:
                 kernels.substep_colored(
                     self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
-                    self._w, self._dx, self._lam, model.inv_mass_d, control.enabled_d,
+                    self._w, self._dx, self._lam, self._props, control.enabled_d,
                     control.attach_d, control.attach_offset_d, control.handle_d,
                     model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
-                    model.radius_d, self._friction_sqrt, self._nbr, self._nbr_count,
-                    model.thickness_d, *colliders.args, colliders.num_colliders,
-                    alpha, gravity, h, 1.0 / h, cfg.contact_relaxation,
+                    self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
+                    alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
                 )  # fmt: skip
         self.step_count += 1
         if cfg.check_divergence:
@@ -234,7 +244,7 @@ class Solver:
             x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
             m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
             self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
-            self._overflow, self._build_box, self._cell, self.config.contact_margin,
+            self._overflow, self._boxes, self._cell, self.config.contact_margin,
             m.max_contact_radius,
         )  # fmt: skip
         self.neighbor_builds += 1
@@ -279,8 +289,6 @@ class Solver:
         self._built_for = None
 
 
-CELLS_PER_REACH = 1
-BUCKETS_PER_PARTICLE = 2
 BLOCKS_PER_THREAD = 4
 MIN_BLOCK_SPRINGS = 2048
 MAX_CROSSING_FRACTION = 0.1
