@@ -25,7 +25,13 @@ from taichi_garment.runtime import (
     init,
     is_initialized,
 )
-from taichi_garment.solver import SimulationDiverged, Snapshot, Solver, SolverConfig
+from taichi_garment.solver import (
+    SimulationDiverged,
+    Snapshot,
+    Solver,
+    SolverConfig,
+    SpringSchedule,
+)
 
 __all__ = [
     "Arch",
@@ -41,6 +47,7 @@ __all__ = [
     "Solver",
     "SolverConfig",
     "SpringKind",
+    "SpringSchedule",
     "State",
     "colliders",
     "current_arch",
