@@ -83,7 +83,11 @@ def init(
         num_threads = int(os.environ["TAICHI_GARMENT_THREADS"])
     if num_threads is not None:
         kwargs["cpu_max_num_threads"] = int(num_threads)
-    target = ti.gpu if requested is Arch.AUTO else getattr(ti, _TI_ARCH[requested])
+    if requested is Arch.AUTO:
+        requested_ti = _auto_arch()
+    else:
+        requested_ti = _TI_ARCH[requested]
+    target = getattr(ti, requested_ti)
     ti.init(arch=target, **kwargs)
     actual = ti.lang.impl.current_cfg().arch
     if requested not in (Arch.AUTO, Arch.CPU) and actual in (ti.x64, ti.arm64):
@@ -91,6 +95,19 @@ def init(
     _arch = Arch.CPU if actual in (ti.x64, ti.arm64) else _arch_from_ti(actual)
     _generation += 1
     return _arch
+
+
+def _auto_arch() -> str:
+    """The GPU backend a plain ``ti.gpu`` would try, chosen without probing: on machines
+    with no GPU driver Taichi 1.7's own fallback chain can crash the process (Vulkan)."""
+    import ctypes.util
+    import platform
+
+    if platform.system() == "Darwin" and platform.machine() == "arm64":
+        return "metal"
+    if ctypes.util.find_library("cuda") or os.path.exists("/dev/nvidiactl"):
+        return "cuda"
+    return "cpu"
 
 
 def _arch_from_ti(actual) -> Arch:

@@ -270,3 +270,11 @@ def test_builder_springs_and_masses():
     for c in range(len(o) - 1):
         p = data.spring_pairs[o[c] : o[c + 1]].ravel()
         assert len(np.unique(p)) == len(p)
+
+
+def test_auto_arch_starts_without_crashing():
+    # A plain ti.gpu probe segfaults on some machines without a GPU driver.
+    code = "import taichi_garment as tg; print(tg.init('auto').value)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] in {a.value for a in tg.Arch}
