@@ -9,9 +9,7 @@ pointcloud.npz; rgb.png, depth.png, pointcloud.png from the scene camera; summar
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -139,39 +137,18 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
 
 
 def main(argv=None) -> int:
-    from scenes.config import scene_names
+    from scenes.cli import check_scene_args, fail, scene_parser
 
-    names = scene_names()
-    p = argparse.ArgumentParser(
-        prog="python -m scenes.build",
-        description="Build and settle a garment pile, write USD, point cloud and renders.",
+    p = scene_parser(
+        "python -m scenes.build",
+        "Build and settle a garment pile, write USD, point cloud and renders.",
     )
-    p.add_argument("scene", help=f"one of: {', '.join(names)}")
-    p.add_argument("--seed", type=int, default=0, help="pile seed (same seed, same pile)")
-    p.add_argument("--garments", type=str, default=None, help="number of garments, 1-9")
-    p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--usda", action="store_true", help="write text .usda instead of .usd")
     p.add_argument("--frames", type=int, default=120, help="max time samples in the USD")
-    p.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
-    p.add_argument("--arch", default="auto", help="auto | cpu | gpu | cuda | vulkan | metal")
     args = p.parse_args(argv)
-
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-
-    if args.scene not in names:
-        return fail(f"unknown scene {args.scene!r}; valid scenes: {', '.join(names)}")
-    num = None
-    if args.garments is not None:
-        try:
-            num = int(args.garments)
-        except ValueError:
-            return fail(f"--garments must be an integer in [1, 9], got {args.garments!r}")
-        if not 1 <= num <= 9:
-            return fail(f"--garments must be an integer in [1, 9], got {num}")
-    if args.resolution is not None and not 0.005 <= args.resolution <= 0.2:
-        return fail("--resolution must be in [0.005, 0.2] m")
+    error, num = check_scene_args(args)
+    if error:
+        return fail(error)
     if args.frames < 2:
         return fail("--frames must be >= 2")
 

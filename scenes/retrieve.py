@@ -9,9 +9,7 @@ the retrieval, time-sampled), strip.png (frames from the scene camera) and outco
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,32 +23,16 @@ def _parse_point(text: str) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    from scenes.config import scene_names
+    from scenes.cli import check_scene_args, fail, scene_parser
 
-    names = scene_names()
-    p = argparse.ArgumentParser(
-        prog="python -m scenes.retrieve",
-        description="Run one retrieval and write USD, PNGs, outcome.",
-    )
-    p.add_argument("scene", help=f"one of: {', '.join(names)}")
-    p.add_argument("--seed", type=int, default=0, help="pile seed")
+    p = scene_parser("python -m scenes.retrieve", "Run one retrieval and write USD, PNGs, outcome.")
     how = p.add_mutually_exclusive_group(required=True)
     how.add_argument("--point", type=str, help="grasp point x,y,z in m (snaps to the pile)")
     how.add_argument("--random", action="store_true", help="grasp a random visible point")
-    p.add_argument("--garments", type=int, default=None, help="number of garments, 1-9")
-    p.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
-    p.add_argument("--out", type=Path, default=None, help="output folder")
-    p.add_argument("--arch", default="auto", help="auto | cpu | gpu | ...")
     args = p.parse_args(argv)
-
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-
-    if args.scene not in names:
-        return fail(f"unknown scene {args.scene!r}; valid scenes: {', '.join(names)}")
-    if args.garments is not None and not 1 <= args.garments <= 9:
-        return fail(f"--garments must be an integer in [1, 9], got {args.garments}")
+    error, num = check_scene_args(args)
+    if error:
+        return fail(error)
     point = None
     if args.point is not None:
         try:
@@ -67,7 +49,7 @@ def main(argv=None) -> int:
 
     tg.init(args.arch)
     env = GarmentPileEnv(
-        args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution
+        args.scene, seed=args.seed, garments=num, resolution=args.resolution
     )
     try:
         obs = env.reset()
