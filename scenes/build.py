@@ -24,6 +24,35 @@ def _palette(k: int) -> np.ndarray:
     return np.asarray(colormaps["tab10"].colors)[np.arange(k) % 10]
 
 
+def write_stage(path: Path, pile, frames, times, camera, colors=None) -> None:
+    """USD stage: fixture meshes, every garment time-sampled at ``times`` s from
+    ``frames`` (each (N,3) m, all particles), and the scene camera."""
+    from taichi_garment.usd import StageWriter
+
+    writer = StageWriter(path, fps=60.0)
+    for name, v, f in pile.fixture.meshes():
+        writer.add_static_mesh(name, v, f)
+    offsets = pile.model.particle_offsets
+    names = []
+    for g, mesh in enumerate(pile.garments):
+        names.append(f"g{g}_{mesh.category.value}")
+        extra = {} if colors is None else {"color": tuple(colors[g])}
+        writer.add_garment(
+            names[-1],
+            np.asarray(mesh.triangles),
+            num_vertices=int(offsets[g + 1] - offsets[g]),
+            **extra,
+        )
+    for frame, t in zip(frames, times):
+        writer.add_frame(
+            round(t * 60.0),
+            {name: frame[offsets[g] : offsets[g + 1]] for g, name in enumerate(names)},
+        )
+    writer.set_time_range(round(times[0] * 60.0), round(times[-1] * 60.0))
+    writer.add_camera("scene_camera", camera)
+    writer.save()
+
+
 def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -> dict:
     """Write USD, point cloud, PNGs and summary for a built pile; return the summary."""
     import matplotlib
@@ -33,7 +62,6 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
 
     from scenes.observe import observe, render_scene
     from taichi_garment.camera import save_png, shade
-    from taichi_garment.usd import StageWriter
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = pile.config
@@ -50,27 +78,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     if max_frames and len(frames) > max_frames:
         pick = np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))
         frames, times = [frames[i] for i in pick], [times[i] for i in pick]
-    writer = StageWriter(usd_path, fps=60.0)
-    for name, v, f in pile.fixture.meshes():
-        writer.add_static_mesh(name, v, f)
-    offsets = model.particle_offsets
-    names = []
-    for g, mesh in enumerate(pile.garments):
-        names.append(writer_name := f"g{g}_{mesh.category.value}")
-        writer.add_garment(
-            writer_name,
-            np.asarray(mesh.triangles),
-            color=tuple(colors[g]),
-            num_vertices=int(offsets[g + 1] - offsets[g]),
-        )
-    for frame, t in zip(frames, times):
-        code = round(t * 60.0)
-        writer.add_frame(
-            code, {names[g]: frame[offsets[g] : offsets[g + 1]] for g in range(pile.num_garments)}
-        )
-    writer.set_time_range(round(times[0] * 60.0), round(times[-1] * 60.0))
-    writer.add_camera("scene_camera", camera)
-    writer.save()
+    write_stage(usd_path, pile, frames, times, camera, colors)
 
     intr = camera.intrinsics
     arrays = dict(
@@ -106,6 +114,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     fig.savefig(out / "pointcloud.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
 
+    offsets = model.particle_offsets
     summary = dict(
         scene=cfg.name,
         seed=pile.seed,

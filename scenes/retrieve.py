@@ -23,6 +23,7 @@ def _parse_point(text: str) -> np.ndarray:
 
 
 def main(argv=None) -> int:
+    from scenes.build import write_stage
     from scenes.cli import check_scene_args, fail, scene_parser
 
     p = scene_parser("python -m scenes.retrieve", "Run one retrieval and write USD, PNGs, outcome.")
@@ -45,12 +46,9 @@ def main(argv=None) -> int:
     from scenes.observe import render_scene
     from scenes.pile import PileError
     from taichi_garment.camera import save_png, shade
-    from taichi_garment.usd import StageWriter
 
     tg.init(args.arch)
-    env = GarmentPileEnv(
-        args.scene, seed=args.seed, garments=num, resolution=args.resolution
-    )
+    env = GarmentPileEnv(args.scene, seed=args.seed, garments=num, resolution=args.resolution)
     try:
         obs = env.reset()
     except PileError as err:
@@ -66,23 +64,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     frames = [(0.0, start_x)] + env.frames
-    writer = StageWriter(out / "motion.usd", fps=60.0)
-    for name, v, f in pile.fixture.meshes():
-        writer.add_static_mesh(name, v, f)
-    offsets = pile.model.particle_offsets
-    names_g = []
-    for g, mesh in enumerate(pile.garments):
-        names_g.append(f"g{g}_{mesh.category.value}")
-        writer.add_garment(
-            names_g[-1], np.asarray(mesh.triangles), num_vertices=int(offsets[g + 1] - offsets[g])
-        )
-    for t, x in frames:
-        writer.add_frame(
-            round(t * 60), {names_g[g]: x[offsets[g] : offsets[g + 1]] for g in range(len(names_g))}
-        )
-    writer.set_time_range(0, round(frames[-1][0] * 60))
-    writer.add_camera("scene_camera", env.camera)
-    writer.save()
+    write_stage(
+        out / "motion.usd", pile, [x for _, x in frames], [t for t, _ in frames], env.camera
+    )
 
     picks = np.unique(np.linspace(0, len(frames) - 1, 6).round().astype(int))
     tiles = [shade(render_scene(env.camera, pile.fixture, pile.model, frames[i][1])) for i in picks]
