@@ -99,6 +99,11 @@ class ScoreConfig:
         """Tiny encoder and head, for tests and smoke runs."""
         return cls(encoder=PointNet2Config.tiny(), hidden=32)
 
+    @classmethod
+    def small(cls):
+        """Small encoder and head (:meth:`PointNet2Config.small`): CPU-sized experiments."""
+        return cls(encoder=PointNet2Config.small(), hidden=64)
+
     def to_dict(self) -> dict[str, Any]:
         return {"encoder": self.encoder.to_dict(), "hidden": self.hidden, "dropout": self.dropout}
 

@@ -136,6 +136,16 @@ class PointNet2Config:
             fp_mlps=((64,), (64, 32), (32, 32)),
         )
 
+    @classmethod
+    def small(cls) -> PointNet2Config:
+        """A net that trains in minutes on a laptop CPU: the paper's topology at half the
+        centres and a quarter of the widths (about 1/10 of its compute)."""
+        return cls(
+            sa=(SAConfig(256, 0.2, 32, (32, 32, 64)), SAConfig(64, 0.4, 32, (64, 64, 128))),
+            global_mlp=(128, 256),
+            fp_mlps=((128,), (128, 64), (64, 64)),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Plain primitives (lists, not tuples) so it survives JSON and weights-only loads."""
         return {

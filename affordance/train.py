@@ -86,11 +86,14 @@ class Device(enum.Enum):
 
 class ModelSize(enum.Enum):
     PAPER = "paper"
+    SMALL = "small"  # CPU-sized experiments
     TINY = "tiny"  # for tests and smoke runs
 
     def config(self, kind: ModuleKind) -> ScoreConfig:
         cls = config_class(kind)
-        return cls() if self is ModelSize.PAPER else cls.tiny()
+        if self is ModelSize.PAPER:
+            return cls()
+        return cls.small() if self is ModelSize.SMALL else cls.tiny()
 
 
 @dataclasses.dataclass(frozen=True)

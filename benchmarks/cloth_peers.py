@@ -13,6 +13,10 @@ Newton setups (``import newton``, device "cpu"; Warp runs CPU kernels on one thr
   the stiffness of ours (2e4 N/m) plus dihedral bending, 10 substeps x 10 iterations
   (its Jacobi constraint passes need more iterations than our Gauss-Seidel ones).
   Particle self-contact uses the model's hash grid.
+* ``vbd``: :class:`newton.solvers.SolverVBD` (vertex block descent on FEM triangles, with
+  its vertex-triangle / edge-edge self-contact at our contact thickness and a
+  penetration-free step bound), 10 substeps x ``--vbd-iterations`` (5) iterations, as in
+  Newton's cloth examples (graph-coloured, FEM membrane at 1e4 N/m).
 * ``semi-implicit``: :class:`newton.solvers.SolverSemiImplicit` (FEM triangles, penalty
   contact; its all-pairs particle-triangle contact off, particle self-contact on, as for
   XPBD). An explicit integrator is stable only while stiffness k < ~4 m / h^2; with
@@ -59,9 +63,14 @@ RADIUS = tg.ModelBuilder.CONTACT_SPACING_FACTOR * EDGE  # our contact radius on 
 
 
 
-def newton_setups(xpbd_iterations: int, semi_substeps: list[int]) -> list[dict]:
+def newton_setups(
+    xpbd_iterations: int, semi_substeps: list[int], vbd_iterations: int = 5
+) -> list[dict]:
     """The Newton setups to run (see the module docstring)."""
-    setups = [dict(name="xpbd", solver="xpbd", substeps=10, iterations=xpbd_iterations)]
+    setups = [
+        dict(name="xpbd", solver="xpbd", substeps=10, iterations=xpbd_iterations),
+        dict(name="vbd", solver="vbd", substeps=10, iterations=vbd_iterations),
+    ]
     for n in semi_substeps:
         setups.append(dict(name="semi-implicit", solver="semi_implicit", substeps=n,
                            iterations=None))  # fmt: skip
@@ -120,6 +129,8 @@ def build_newton(num_cloths: int, setup: dict):
     import newton
     import warp as wp
 
+    if setup["solver"] == "vbd":
+        return build_newton_vbd(num_cloths, setup)
     xpbd = setup["solver"] == "xpbd"
     scale = (setup["substeps"] / 10.0) ** 2  # explicit stability: k ~ m / h^2
     soft_k, soft_kd = 1.0 * scale, 1.0e-4 * np.sqrt(scale)
@@ -155,6 +166,46 @@ def build_newton(num_cloths: int, setup: dict):
         # Particle self-contact only, as for XPBD: its brute-force triangle contact (every
         # particle against every triangle) alone would take ~500x longer.
         solver = newton.solvers.SolverSemiImplicit(model, enable_tri_contact=False)
+    return model, solver
+
+
+VBD_MEMBRANE_KE = 1.0e4  # N/m, Newton's cloth examples
+VBD_CONTACT_KE = 1.0e4  # N/m
+
+
+def build_newton_vbd(num_cloths: int, setup: dict):
+    """Newton VBD model of the drop: self-contact at our contact radius."""
+    import newton
+    import warp as wp
+
+    builder = newton.ModelBuilder()
+    for v, f in sheet_vertices(num_cloths):
+        builder.add_cloth_mesh(
+            pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0,
+            vel=wp.vec3(0.0, 0.0, 0.0), vertices=[wp.vec3(*p) for p in v],
+            indices=f.ravel().tolist(), density=DENSITY, particle_radius=RADIUS,
+            tri_ke=VBD_MEMBRANE_KE, tri_ka=VBD_MEMBRANE_KE, tri_kd=0.0, edge_ke=1.0e-2,
+            edge_kd=0.0,
+        )  # fmt: skip
+    ground = builder.default_shape_cfg.copy()
+    ground.mu, ground.ke, ground.kd = 0.6, VBD_CONTACT_KE, 1.0e-2
+    builder.add_ground_plane(cfg=ground)
+    builder.color(include_bending=True)  # VBD solves one colour of vertices at a time
+    model = builder.finalize(device="cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = VBD_CONTACT_KE, 1e-2, 0.6
+    solver = newton.solvers.SolverVBD(
+        model, iterations=setup["iterations"], particle_enable_self_contact=True,
+        # Interaction distance = our contact thickness (two particle radii); the gap is
+        # the extra reach of its contact detection.
+        particle_self_contact_margin=2.0 * RADIUS, particle_self_contact_gap=0.5 * RADIUS,
+        particle_topological_contact_filter_threshold=2,
+        # Self-contact detection before and after each step, not every iteration: ~1.5x
+        # faster here, and the stack still ends clean.
+        collision_frequency_type={
+            newton.solvers.SolverBase.CollisionSlot.SOFT_SELF_CONTACT:
+                newton.solvers.SolverBase.CollisionFrequencyType.PRE_POST_INIT,
+        },
+    )  # fmt: skip
     return model, solver
 
 
@@ -200,9 +251,10 @@ def main(argv=None) -> int:
     p.add_argument("--cloths", type=int, default=5)
     p.add_argument("--seconds", type=float, default=0.5, help="simulated seconds per setup")
     p.add_argument("--threads", type=int, default=None, help="our CPU threads (default: all)")
-    p.add_argument("--skip", nargs="*", default=[], choices=["xpbd", "semi-implicit"],
+    p.add_argument("--skip", nargs="*", default=[], choices=["xpbd", "vbd", "semi-implicit"],
                    help="Newton solvers to leave out")
     p.add_argument("--xpbd-iterations", type=int, default=10)
+    p.add_argument("--vbd-iterations", type=int, default=5)
     p.add_argument("--semi-substeps", type=int, nargs="+", default=[10, 40],
                    help="substep counts of the semi-implicit runs")
     p.add_argument("--json", action="store_true", help="print one JSON list")
@@ -215,7 +267,7 @@ def main(argv=None) -> int:
     rows = [run_ours(args.cloths, args.seconds)]
     if not args.json:
         print(describe(rows[0]), flush=True)
-    for setup in newton_setups(args.xpbd_iterations, args.semi_substeps):
+    for setup in newton_setups(args.xpbd_iterations, args.semi_substeps, args.vbd_iterations):
         if setup["name"] in args.skip:
             continue
         rows.append(run_newton(args.cloths, args.seconds, setup))

@@ -19,6 +19,12 @@ NEIGHBOR_CAPACITY = 32
 # last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] the positions (m) then.
 SPREAD_BLOCK = 256
 DISP_LO, DISP_HI, BUILD_LO, BUILD_HI = range(4)
+# Taichi 1.7's CPU backend hands its threads range-for iterations in chunks of at least
+# 512 whatever ``block_dim`` says (its adaptive block size; the compile option to turn it
+# off is not honoured), so a loop over a few heavy items (blocks of particles or springs)
+# runs on one thread. Loops over such items stride by CHUNK: item k is iteration
+# k * CHUNK, alone in its chunk, and each chunk can go to another thread.
+CHUNK = 512
 
 # Static per-particle properties, one vector each (fewer kernel arguments, ~7 us each per
 # launch): inverse mass 1/kg, contact radius m, collider thickness m, square roots of the
@@ -354,8 +360,10 @@ def _find_partners(
 def _measure_positions(x: ti.template(), enabled: ti.template(), boxes: ti.template()):
     """The BUILD boxes (m) of the enabled positions of each block of particles."""
     n = x.shape[0]
-    ti.loop_config(block_dim=1)
-    for b in range(boxes.shape[1]):
+    for t in range(boxes.shape[1] * CHUNK):
+        if t % CHUNK != 0:
+            continue
+        b = t // CHUNK
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
@@ -486,8 +494,10 @@ def _measure_displacements(
 ):
     """The DISP boxes of each block of particles (see :func:`_add_displacement`)."""
     n = x.shape[0]
-    ti.loop_config(block_dim=1)
-    for b in range(boxes.shape[1]):
+    for t in range(boxes.shape[1] * CHUNK):
+        if t % CHUNK != 0:
+            continue
+        b = t // CHUNK
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
@@ -648,6 +658,16 @@ def substep_colored(
                          prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
 
 
+@ti.func
+def _contact_correction(
+    i, x_seen: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
+    nbr: ti.template(), nbr_count: ti.template(), relaxation,
+):
+    """Averaged Jacobi contact correction (m) of particle i against positions ``x_seen``."""
+    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count)
+    return corr * (relaxation / ti.max(count, 1))
+
+
 @ti.kernel
 def substep_partitioned(
     iterations: ti.template(),
@@ -656,7 +676,7 @@ def substep_partitioned(
     v: Vec3Arr,
     x_prev: Vec3Arr,
     w: FArr,
-    dx: Vec3Arr,
+    x_seen: Vec3Arr,
     lam: FArr,
     props: PropsArr,
     enabled: IArr,
@@ -696,32 +716,52 @@ def substep_partitioned(
     only them, in colour order; springs [blocks[B][1], blocks[B+1][1]) cross blocks. Each
     iteration, one task per block projects its springs in order (serial Gauss-Seidel; no
     two blocks share a particle), then one serial task the crossing springs: two barriers
-    instead of one per colour. A block task also starts the iteration for its particles.
+    instead of one per colour.
+
+    The Jacobi contact pass needs every particle's position after the springs; instead of
+    a parallel pass of its own (a barrier, ~0.1 ms of thread wake-ups on a small VM), the
+    serial task copies positions to ``x_seen`` (N,) m and the next block task (or the final
+    collider pass) computes its particles' contact corrections from that copy before
+    moving them: the same sums, one barrier fewer per iteration.
     """
     inv_h2 = inv_h * inv_h
     gravity = vec3(gx, gy, gz)
     num_blocks = blocks.shape[0] - 2
+    n = x.shape[0]
     for it in ti.static(range(iterations)):
-        ti.loop_config(block_dim=1)
-        for b in range(num_blocks):
+        for t in range(num_blocks * CHUNK):
+            if t % CHUNK != 0:
+                continue
+            b = t // CHUNK
             for i in range(blocks[b][0], blocks[b + 1][0]):
-                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, props, enabled,
-                                 attach, attach_offset, handles, alpha, gravity, h)
+                if ti.static(it == 0):
+                    _predict(i, x, v, x_prev, w, props, enabled, attach, attach_offset, handles,
+                             alpha, gravity, h)
+                elif ti.static(it - 1 >= contact_from):
+                    x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr,
+                                                      nbr_count, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
         ti.loop_config(serialize=True)
-        for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
-            _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
-        if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
-    n = x.shape[0]
-    ti.loop_config(block_dim=1)
-    for b in range(boxes.shape[1]):
+        for _ in range(1):
+            for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
+                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+            if ti.static(it >= contact_from):
+                for i in range(n):
+                    x_seen[i] = x[i]
+    for t in range(boxes.shape[1] * CHUNK):
+        if t % CHUNK != 0:
+            continue
+        b = t // CHUNK
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, props, ops,
-                             prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
+            if ti.static(contact_from < iterations):
+                x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
+                                                  relaxation)
+            _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                     num_colliders)
+            v[i] = (x[i] - x_prev[i]) * inv_h
             if ti.static(contact_from < iterations):
                 lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
         boxes[DISP_LO, b] = lo

@@ -27,6 +27,36 @@ from taichi_garment.builder import ModelData
 from taichi_garment.model import MAX_GRIPPERS, Control, Model, State, _ndarray
 
 
+class _Launcher:
+    """Calls one Taichi kernel again and again with arguments of unchanging types.
+
+    Taichi's ``kernel(*args)`` finds the compiled instance by inspecting every argument
+    (~3 us per ndarray, half of its Python overhead: ~0.1 ms for a substep's 30
+    arguments, paid every substep). Template arguments and ndarray element types are
+    fixed per Solver, so after the first call this launches the compiled instance
+    directly; if Taichi's internals differ from 1.7's, it keeps to the plain call.
+    """
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self._primal = None
+        self._compiled = None
+        self._plain = False
+
+    def __call__(self, *args):
+        if self._compiled is not None:
+            return self._primal.launch_kernel(self._compiled, *args)
+        result = self.kernel(*args)
+        if not self._plain:
+            try:
+                primal = self.kernel._primal
+                key = primal.ensure_compiled(*args)
+                self._compiled, self._primal = primal.compiled_kernels[key], primal
+            except Exception:  # another Taichi: the plain call from now on
+                self._plain = True
+        return result
+
+
 class SimulationDiverged(RuntimeError):
     """The simulation produced NaN/inf or a particle faster than the configured limit."""
 
@@ -128,6 +158,8 @@ class Solver:
         self._x_prev = ti.ndarray(ti.math.vec3, shape=n)
         self._x_build = ti.ndarray(ti.math.vec3, shape=n)
         self._w = ti.ndarray(ti.f32, shape=n)
+        # COLORED: the contact corrections (m); PARTITIONED: the positions (m) its folded
+        # contact passes read (see kernels.substep_partitioned).
         self._dx = ti.ndarray(ti.math.vec3, shape=n)
         self._lam = ti.ndarray(ti.f32, shape=max(model.num_springs, 1))
         buckets = 1 << max(10, int(math.ceil(math.log2(2 * n))))
@@ -148,6 +180,11 @@ class Solver:
         self._cell = reach * (1.0 + 1e-4)
         self.neighbor_builds = 0
         self._built_for = None
+        self._substep_partitioned = _Launcher(kernels.substep_partitioned)
+        self._substep_colored = _Launcher(kernels.substep_colored)
+        self._lists_excess = _Launcher(kernels.lists_excess)
+        self._build = _Launcher(kernels.build_neighbors)
+        self._measure_particles = _Launcher(kernels.measure_particles)
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
         # The Model's static per-particle arrays in one (see kernels.Props).
@@ -208,7 +245,7 @@ class Solver:
                 if self._built_for == key and (sub == 0 or not partitioned):
                     # The partitioned substep returns the check for the next one; at a frame
                     # start the state may have been set from outside since.
-                    excess = kernels.lists_excess(
+                    excess = self._lists_excess(
                         x, v, self._x_build, control.enabled_d, self._boxes, gx, gy, gz, h,
                         cfg.contact_margin, contact,
                     )  # fmt: skip
@@ -217,7 +254,7 @@ class Solver:
                     self._built_for = key
             alpha = (sub + 1) / cfg.substeps
             if partitioned:
-                excess = kernels.substep_partitioned(
+                excess = self._substep_partitioned(
                     cfg.iterations, contact_from, x, v, self._x_prev, self._w, self._dx,
                     self._lam, self._props, control.enabled_d, control.attach_d,
                     control.attach_offset_d, control.handle_d, self._pairs, self._params,
@@ -226,7 +263,7 @@ class Solver:
                     cfg.contact_relaxation, cfg.contact_margin, contact,
                 )  # fmt: skip
             else:
-                kernels.substep_colored(
+                self._substep_colored(
                     self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
                     self._w, self._dx, self._lam, self._props, control.enabled_d,
                     control.attach_d, control.attach_offset_d, control.handle_d,
@@ -240,7 +277,7 @@ class Solver:
 
     def _build_neighbors(self, x, control: Control) -> None:
         m = self.model
-        kernels.build_neighbors(
+        self._build(
             x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
             m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
             self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
@@ -250,7 +287,7 @@ class Solver:
         self.neighbor_builds += 1
 
     def _check_divergence(self, state: State, control: Control) -> None:
-        kernels.measure_particles(
+        self._measure_particles(
             state.x, state.v, self.model.garment_d, control.enabled_d, self._measure
         )
         stats = self._measure.to_numpy()
@@ -271,7 +308,7 @@ class Solver:
 
     def max_speeds(self, state: State, control: Control) -> np.ndarray:
         """(G,) max particle speed per garment, m/s."""
-        kernels.measure_particles(
+        self._measure_particles(
             state.x, state.v, self.model.garment_d, control.enabled_d, self._measure
         )
         return self._measure.to_numpy()[:, 0].copy()

@@ -278,3 +278,64 @@ def test_auto_arch_starts_without_crashing():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] in {a.value for a in tg.Arch}
+
+
+def _two_sheet_drop(schedule, frames=45):
+    b = tg.ModelBuilder()
+    v0, f0 = grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.05))
+    v1, f1 = grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.12))
+    b.add_cloth(v0, f0)
+    b.add_cloth(v1, f1)
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model, SolverConfig(spring_schedule=schedule))
+    run(solver, state, control, frames)
+    return model, state.positions()
+
+
+def test_cpu_and_gpu_spring_schedules_agree(ti_cpu):
+    # PARTITIONED (CPU: blocks of springs on a few threads, contact folded into the block
+    # tasks) and COLORED (GPU: colour by colour, separate contact passes) order the
+    # Gauss-Seidel projections differently; the physics must not depend on it.
+    model, xp = _two_sheet_drop("partitioned")
+    _, xc = _two_sheet_drop("colored")
+    for g in range(2):
+        sl = model.garment_slice(g)
+        assert abs(xp[sl, 2].mean() - xc[sl, 2].mean()) < 2e-3
+        assert np.abs(xp[sl] - xc[sl]).max() < 0.02
+    lower, upper = xp[model.garment_slice(0)], xp[model.garment_slice(1)]
+    gap = np.min(np.linalg.norm(upper[:, None] - lower[None], axis=2))
+    assert gap > model.data.contact_radius.min()
+
+
+def test_cached_kernel_launch_matches_plain_call(ti_cpu):
+    import taichi as ti
+
+    from taichi_garment.solver import _Launcher
+
+    @ti.kernel
+    def axpy(a: ti.f32, x: ti.types.ndarray(), y: ti.types.ndarray()) -> ti.f32:
+        total = 0.0
+        for i in x:
+            y[i] = a * x[i] + y[i]
+            total += y[i]
+        return total
+
+    x = ti.ndarray(ti.f32, shape=8)
+    x.from_numpy(np.arange(8, dtype=np.float32))
+    y = ti.ndarray(ti.f32, shape=8)
+    launch = _Launcher(axpy)
+    assert launch(2.0, x, y) == pytest.approx(56.0)  # first call: Taichi's own path
+    assert launch._compiled is not None
+    assert launch(1.0, x, y) == pytest.approx(56.0 + 28.0)  # cached instance, fresh scalar
+    np.testing.assert_allclose(y.to_numpy(), 3 * np.arange(8))
+
+    calls = []
+
+    def plain(*args):  # no Taichi internals: the launcher keeps to the plain call
+        calls.append(args)
+        return len(calls)
+
+    fallback = _Launcher(plain)
+    assert fallback(1) == 1 and fallback(2) == 2 and fallback._plain
