@@ -557,6 +557,43 @@ def _val_mask(
 # --------------------------------------------------------------------------- dataset
 
 
+def _cloud_ids(points: np.ndarray) -> np.ndarray:
+    """(M,) int64: samples with bit-identical clouds (M, N, 3) share an id (0, 1, ...).
+
+    The collector labels many actions from one settled pile, so most samples share their
+    observation; a batch then needs one forward pass per distinct cloud, not per sample.
+    """
+    ids = np.empty(len(points), dtype=np.int64)
+    seen: dict[tuple[int, bytes], int] = {}
+    for i, cloud in enumerate(points):
+        raw = np.ascontiguousarray(cloud).tobytes()
+        ids[i] = seen.setdefault((zlib.crc32(raw), raw[:64]), len(seen))
+    return ids
+
+
+def cloud_batches(
+    cloud_ids: np.ndarray, batch_size: int, generator: torch.Generator
+) -> list[list[int]]:
+    """An epoch of batches (sample indices) that keep each cloud's samples together.
+
+    Clouds come in a random order (``generator``), and each batch takes whole clouds until
+    it holds ``batch_size`` samples or more (a cloud with more samples than that forms
+    its own batch). Every sample appears once.
+    """
+    clouds = np.unique(cloud_ids)
+    order = clouds[torch.randperm(len(clouds), generator=generator).numpy()]
+    members = {int(c): np.flatnonzero(cloud_ids == c).tolist() for c in clouds}
+    batches, current = [], []
+    for c in order:
+        current.extend(members[int(c)])
+        if len(current) >= batch_size:
+            batches.append(current)
+            current = []
+    if current:
+        batches.append(current)
+    return batches
+
+
 class ShardDataset(Dataset):
     """The samples of a dataset directory that module ``kind`` learns from.
 
@@ -609,6 +646,7 @@ class ShardDataset(Dataset):
                 f"{self.root}: {self.num_unlabelled} adaptation samples are "
                 "unlabelled; label them with a retrieval checkpoint first"
             )
+        self.cloud_ids = _cloud_ids(self.arrays["points"])
         self._target = {
             ModuleKind.RETRIEVAL: "action_index",
             ModuleKind.PICK: "pick_index",
@@ -660,6 +698,7 @@ class ShardDataset(Dataset):
             "points": torch.from_numpy(a["points"][i]),
             "label": torch.tensor(float(a["label"][i])),
             "index": torch.tensor(int(a[self._target][i])),
+            "cloud": torch.tensor(int(self.cloud_ids[i])),
         }
         if self.kind is ModuleKind.PLACE:
             item["pick_index"] = torch.tensor(int(a["pick_index"][i]))

@@ -40,7 +40,7 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import DataError, ShardDataset, Split
+from .data import DataError, ShardDataset, Split, cloud_batches
 from .modules import (
     AffordanceModel,
     MarginRule,
@@ -247,12 +247,33 @@ def _device(d: Device) -> torch.device:
 
 def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
                   device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Logit at each sample's supervised point, and its label."""
-    points = batch["points"].to(device, non_blocking=True)
+    """Logit at each sample's supervised point, and its label.
+
+    Samples that share a cloud (``batch["cloud"]``) share one forward pass, unless the
+    model is conditioned on a per-sample pick point.
+    """
+    points = batch["points"]
     pick = batch.get("pick_index")
-    logits = model.logits(points, None if pick is None else pick.to(device))
-    idx = batch["index"].to(device).view(-1, 1)
-    return logits.gather(1, idx).squeeze(1), batch["label"].to(device).float()
+    idx = batch["index"].to(device)
+    label = batch["label"].to(device).float()
+    cloud = batch.get("cloud")
+    if pick is None and cloud is not None:
+        _, first, inverse = _unique_first(cloud)
+        if len(first) < len(cloud):
+            logits = model.logits(points[first].to(device, non_blocking=True))
+            return logits[inverse.to(device), idx], label
+    logits = model.logits(points.to(device, non_blocking=True),
+                          None if pick is None else pick.to(device))
+    return logits.gather(1, idx.view(-1, 1)).squeeze(1), label
+
+
+def _unique_first(ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unique values of ``ids`` (B,), the index of each one's first occurrence, and the
+    position of each element in the unique values."""
+    values, inverse = torch.unique(ids, return_inverse=True)
+    first = torch.full((len(values),), len(ids), dtype=torch.long)
+    first.scatter_reduce_(0, inverse, torch.arange(len(ids)), reduce="amin")
+    return values, first, inverse
 
 
 @torch.no_grad()
@@ -366,7 +387,14 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         # as an uninterrupted one, with no RNG state in the checkpoint.
         torch.manual_seed(cfg.seed * 100_003 + epoch)
         order = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
-        loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=order)
+        cloud_ids = getattr(train_set, "cloud_ids", None)
+        if cloud_ids is not None and cfg.module is not ModuleKind.PLACE:
+            # Whole clouds per batch: one forward pass serves all of a pile's labels.
+            loader = DataLoader(train_set, batch_sampler=cloud_batches(
+                cloud_ids, cfg.batch_size, order))
+        else:
+            loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True,
+                                generator=order)
         model.train()
         t0, loss_sum, seen = time.perf_counter(), 0.0, 0
         bar = tqdm(loader, desc=f"{cfg.module.value} epoch {epoch}/{cfg.epochs}",

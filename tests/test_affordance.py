@@ -364,6 +364,33 @@ def test_dataset_split_by_pile_and_stats(tmp_path, rng, capsys):
     assert err.count("\n") == 1 and "no such dataset directory" in err
 
 
+def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
+    root = tmp_path / "ds"
+    with D.ShardWriter(root, "retrieval", shard_size=64) as w:
+        for pile in range(6):
+            pts = _cloud(rng, 96)
+            for k in range(4):  # four labelled grasps of one observed pile
+                w.add(D.RetrievalSample(pts, np.zeros(96, np.int16), ["tshirt"], pts[k * 7],
+                                        k % 2, "sofa", pile))
+    ds = D.ShardDataset(root, "retrieval", "all")
+    ids = ds.cloud_ids
+    assert len(np.unique(ids)) == 6
+    assert all(len(np.unique(ds.arrays["pile_seed"][ids == c])) == 1 for c in np.unique(ids))
+    batches = D.cloud_batches(ids, 10, torch.Generator().manual_seed(0))
+    flat = sorted(i for b in batches for i in b)
+    assert flat == list(range(len(ds)))  # every sample once
+    for b in batches:  # no cloud split across batches
+        for c in np.unique(ids[b]):
+            assert set(np.flatnonzero(ids == c)) <= set(b)
+    model = build_model("retrieval", RetrievalConfig.tiny()).eval()
+    batch = torch.utils.data.default_collate([ds[i] for i in batches[0]])
+    with torch.no_grad():
+        grouped, label = T._batch_logits(model, batch, torch.device("cpu"))
+        plain = model.logits(batch["points"]).gather(1, batch["index"].view(-1, 1)).squeeze(1)
+    torch.testing.assert_close(grouped, plain, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(label, batch["label"])
+
+
 # --------------------------------------------------------------------------- training
 
 
