@@ -175,6 +175,7 @@ class EvalConfig:
     num_points: int = 4096
     figures: bool = False
     arch: str = "auto"
+    stage: Stage | None = None  # every learned policy on this stage's modules
 
     def __post_init__(self) -> None:
         from scenes.config import scene_names
@@ -207,6 +208,12 @@ class EvalConfig:
             raise EvalError(f"step budget must be >= 1, got {self.step_budget}")
         if self.num_points < 16:
             raise EvalError(f"num_points must be >= 16, got {self.num_points}")
+        if self.stage is not None:
+            try:
+                set_(self, "stage", Stage(self.stage))
+            except ValueError:
+                valid = ", ".join(st.value for st in Stage)
+                raise EvalError(f"unknown stage {self.stage!r}; valid: {valid}") from None
 
         def category(c: str) -> str:
             try:
@@ -242,7 +249,8 @@ class EvalConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d.update(split=self.split.value, scenes=list(self.scenes), policies=list(self.policies))
+        d.update(split=self.split.value, scenes=list(self.scenes), policies=list(self.policies),
+                 stage=None if self.stage is None else self.stage.value)
         d.pop("out")  # where a report is written is not part of what it reports
         return d
 
@@ -258,14 +266,16 @@ def checkpoint_candidates(root: os.PathLike | str, scene: str, stage: Stage,
 
 
 def find_checkpoints(root: os.PathLike | str | None, scenes: Sequence[str],
-                     policies: Sequence[str]) -> dict[tuple[str, Stage, ModuleKind], pathlib.Path]:
+                     policies: Sequence[str], stage_override: Stage | None = None,
+                     ) -> dict[tuple[str, Stage, ModuleKind], pathlib.Path]:
     """The checkpoint file of every (scene, stage, module) the policies need; one
-    :class:`EvalError` line naming everything missing."""
-    need = required_modules(policies)
+    :class:`EvalError` line naming everything missing. ``stage_override``: every learned
+    policy uses that stage's modules."""
+    need = required_modules(policies, stage_override)
     if not need:
         return {}
     users = {stage: sorted(p for p in policies if policy_spec(p).modules and
-                           policy_spec(p).stage is stage) for stage in need}
+                           (stage_override or policy_spec(p).stage) is stage) for stage in need}
     if root is None:
         names = sorted({p for ps in users.values() for p in ps})
         raise EvalError(f"learned policies ({', '.join(names)}) need --checkpoints DIR")
@@ -303,11 +313,13 @@ PolicyFactory = Callable[[str, str, np.random.Generator], Policy]
 
 def checkpoint_factory(config: EvalConfig) -> PolicyFactory:
     """Build policies from ``config.checkpoints`` (models loaded once, shared by policies)."""
-    models = _load_models(find_checkpoints(config.checkpoints, config.scenes, config.policies))
+    models = _load_models(find_checkpoints(config.checkpoints, config.scenes, config.policies,
+                                           config.stage))
 
     def factory(scene: str, name: str, rng: np.random.Generator) -> Policy:
         spec = policy_spec(name)
-        kw = {k.value: models[(scene, spec.stage, k)] for k in spec.modules}
+        stage = config.stage or spec.stage
+        kw = {k.value: models[(scene, stage, k)] for k in spec.modules}
         return make_policy(name, rng=rng, scene=scene, **kw)
 
     return factory
@@ -634,6 +646,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-points", type=int, default=4096, help="observation size N")
     p.add_argument("--figures", action="store_true", help="write figures under OUT/figures")
     p.add_argument("--arch", default="auto", help="Taichi arch: auto, cpu, cuda")
+    p.add_argument("--stage", choices=[st.value for st in Stage],
+                   help="every learned policy on this stage's modules (e.g. offline, for "
+                        "runs without the online stage; default: each policy's own)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     return p
 
@@ -650,7 +665,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,
-            arch=a.arch)
+            arch=a.arch, stage=a.stage)
         factory = checkpoint_factory(config)  # fail on missing checkpoints before simulating
         progress = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
         report = evaluate(config, factory, progress)

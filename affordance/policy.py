@@ -609,11 +609,14 @@ def make_policy(
                       fixture=fixture, name=spec.name)
 
 
-def required_modules(names: Sequence[str]) -> dict[Stage, set[ModuleKind]]:
-    """The (stage, module) checkpoints a set of policies needs."""
+def required_modules(
+    names: Sequence[str], stage: Stage | None = None
+) -> dict[Stage, set[ModuleKind]]:
+    """The (stage, module) checkpoints a set of policies needs (``stage``: every learned
+    policy on that stage's modules instead of its own)."""
     out: dict[Stage, set[ModuleKind]] = {}
     for n in names:
         spec = policy_spec(n)
         if spec.modules:
-            out.setdefault(spec.stage, set()).update(spec.modules)
+            out.setdefault(stage or spec.stage, set()).update(spec.modules)
     return out

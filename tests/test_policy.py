@@ -42,6 +42,7 @@ from affordance.policy import (
     HeuristicRule,
     PointSource,
     PolicyError,
+    Stage,
     SupportRelationPolicy,
     choose_free_garment,
     make_policy,
@@ -248,6 +249,17 @@ def test_missing_checkpoints_one_line(tmp_path, capsys):
                  "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "offline/retrieval.pt" in err
+    # --stage offline: the ablations look for offline modules too.
+    with pytest.raises(EvalError, match=r"sofa/offline/place\.pt") as e:
+        find_checkpoints(tmp_path, ("sofa",), ("no-pick", "where2act"), Stage.OFFLINE)
+    assert "online" not in str(e.value)
+    for name in ("retrieval", "pick", "place"):
+        (tmp_path / "sofa" / "offline").mkdir(parents=True, exist_ok=True)
+        (tmp_path / "sofa" / "offline" / f"{name}.pt").write_bytes(b"")
+    found = find_checkpoints(tmp_path, ("sofa",), ("full", "no-place"), Stage.OFFLINE)
+    assert {stage for _, stage, _ in found} == {Stage.OFFLINE} and len(found) == 3
+    with pytest.raises(SystemExit):  # argparse: one usage line, exit 2
+        main(["--scene", "sofa", "--policy", "full", "--stage", "later"])
 
 
 def test_summary_counts_retrievals():
