@@ -213,7 +213,11 @@ class AffordanceModel(nn.Module):
             raise TypeError(f"{type(self).__name__} needs a {want}, got {type(config).__name__}")
         self.config = config
 
-    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+    def logits(self, points: Tensor, pick: Tensor | None = None,
+               clouds: Tensor | None = None) -> Tensor:
+        """Per-point logits ``(B, N)``. ``clouds`` ``(B,)`` (training): sample b observes
+        ``points[clouds[b]]``, so ``points`` ``(U, N, 3)`` holds each distinct cloud once and
+        each is encoded once."""
         raise NotImplementedError
 
     def forward(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
@@ -227,10 +231,12 @@ class _PointScore(AffordanceModel):
         self.head = _Head(self.encoder.feature_dim, config.hidden, config.dropout,
                           config.encoder.bn_eps)
 
-    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+    def logits(self, points: Tensor, pick: Tensor | None = None,
+               clouds: Tensor | None = None) -> Tensor:
         if pick is not None:
             raise ValueError(f"the {self.kind.value} module takes no pick point")
-        return self.head(self.encoder(points))
+        out = self.head(self.encoder(points))
+        return out if clouds is None else out[clouds]
 
 
 class RetrievalAffordance(_PointScore):
@@ -258,12 +264,16 @@ class PlaceAffordance(AffordanceModel):
         c = self.place_encoder.feature_dim
         self.head = _Head(2 * c, config.hidden, config.dropout, config.encoder.bn_eps)
 
-    def logits(self, points: Tensor, pick: Tensor | None = None) -> Tensor:
+    def logits(self, points: Tensor, pick: Tensor | None = None,
+               clouds: Tensor | None = None) -> Tensor:
         if pick is None:
             raise ValueError("the place module needs the pick point (index or 3-D point)")
+        f_pick_all, f_place = self.pick_encoder(points), self.place_encoder(points)
+        if clouds is not None:  # encoded once per distinct cloud, then one row per sample
+            points, f_pick_all, f_place = points[clouds], f_pick_all[clouds], f_place[clouds]
         idx = _pick_indices(points, pick)
-        f_pick = index_points(self.pick_encoder(points), idx.unsqueeze(1)).squeeze(1)  # (B, C)
-        f_place = self.place_encoder(points)  # (B, N, C)
+        f_pick = index_points(f_pick_all, idx.unsqueeze(1)).squeeze(1)  # (B, C)
+        # f_place (B, N, C)
         c = f_place.shape[-1]
         # W [f_p; f_pick] = W_a f_p + W_b f_pick: the pick half once per cloud, not per point,
         # and no (B, N, 2C) concatenation.

@@ -249,21 +249,20 @@ def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
                   device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Logit at each sample's supervised point, and its label.
 
-    Samples that share a cloud (``batch["cloud"]``) share one forward pass, unless the
-    model is conditioned on a per-sample pick point.
+    Samples that share a cloud (``batch["cloud"]``) share one encoder pass.
     """
     points = batch["points"]
     pick = batch.get("pick_index")
+    pick = None if pick is None else pick.to(device)
     idx = batch["index"].to(device)
     label = batch["label"].to(device).float()
     cloud = batch.get("cloud")
-    if pick is None and cloud is not None:
+    clouds = None
+    if cloud is not None:
         _, first, inverse = _unique_first(cloud)
         if len(first) < len(cloud):
-            logits = model.logits(points[first].to(device, non_blocking=True))
-            return logits[inverse.to(device), idx], label
-    logits = model.logits(points.to(device, non_blocking=True),
-                          None if pick is None else pick.to(device))
+            points, clouds = points[first], inverse.to(device)
+    logits = model.logits(points.to(device, non_blocking=True), pick, clouds)
     return logits.gather(1, idx.view(-1, 1)).squeeze(1), label
 
 
@@ -388,7 +387,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         torch.manual_seed(cfg.seed * 100_003 + epoch)
         order = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
         cloud_ids = getattr(train_set, "cloud_ids", None)
-        if cloud_ids is not None and cfg.module is not ModuleKind.PLACE:
+        if cloud_ids is not None:
             # Whole clouds per batch: one forward pass serves all of a pile's labels.
             loader = DataLoader(train_set, batch_sampler=cloud_batches(
                 cloud_ids, cfg.batch_size, order))

@@ -390,6 +390,25 @@ def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
     torch.testing.assert_close(grouped, plain, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(label, batch["label"])
 
+    # The place module is conditioned on each sample's pick: its encoders still run once
+    # per cloud, its head once per sample.
+    root = tmp_path / "ad"
+    with D.ShardWriter(root, "adaptation", shard_size=64) as w:
+        for pile in range(3):
+            pts = _cloud(rng, 96)
+            for k in range(3):
+                w.add(D.AdaptationSample(pts, np.zeros(96, np.int16), ["skirt"], pts[k],
+                                         pts[40 + k], pts + 0.01, "sofa", pile, label=k % 2))
+    ads = D.ShardDataset(root, "place", "all")
+    assert len(np.unique(ads.cloud_ids)) == 3
+    place = build_model("place", PlaceConfig.tiny()).eval()
+    batch = torch.utils.data.default_collate([ads[i] for i in range(len(ads))])
+    with torch.no_grad():
+        grouped, _ = T._batch_logits(place, batch, torch.device("cpu"))
+        plain = place.logits(batch["points"], batch["pick_index"]).gather(
+            1, batch["index"].view(-1, 1)).squeeze(1)
+    torch.testing.assert_close(grouped, plain, rtol=1e-5, atol=1e-5)
+
 
 # --------------------------------------------------------------------------- training
 
