@@ -57,7 +57,8 @@ def init(
             Taichi cannot start raises ``RuntimeError``.
         seed: seed of Taichi's in-kernel RNG (the solver itself draws no random numbers).
         debug: Taichi debug mode (bounds checks; slow).
-        num_threads: CPU threads; default all cores.
+        num_threads: CPU threads; default all cores, or two per core on machines with at
+            most two (see :func:`default_cpu_threads`).
         offline_cache: keep compiled kernels on disk so later processes start fast.
         log_level: Taichi log level.
 
@@ -81,8 +82,9 @@ def init(
     )
     if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
         num_threads = int(os.environ["TAICHI_GARMENT_THREADS"])
-    if num_threads is not None:
-        kwargs["cpu_max_num_threads"] = int(num_threads)
+    if num_threads is None:
+        num_threads = default_cpu_threads()
+    kwargs["cpu_max_num_threads"] = int(num_threads)
     if requested is Arch.AUTO:
         requested_ti = _auto_arch()
     else:
@@ -95,6 +97,20 @@ def init(
     _arch = Arch.CPU if actual in (ti.x64, ti.arm64) else _arch_from_ti(actual)
     _generation += 1
     return _arch
+
+
+def default_cpu_threads(cores: int | None = None) -> int:
+    """Taichi CPU threads when none are asked for: one per core, two per core on machines
+    with at most two cores.
+
+    Every parallel loop of a substep hands chunks to the thread pool and waits for the
+    last; on small (virtual) machines a worker that wakes late stalls the whole loop, and a
+    spare worker per core takes its chunks meanwhile. Measured on a 2-core VM
+    (``benchmarks/cloth_step.py``): 5 dropped sheets 1.6-1.9 s wall per simulated second
+    with 4 threads against 2.0-2.3 s with 2, 10 sheets 3.5 s against 4.9 s.
+    """
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    return 2 * cores if cores <= 2 else cores
 
 
 def _auto_arch() -> str:

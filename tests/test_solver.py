@@ -339,3 +339,9 @@ def test_cached_kernel_launch_matches_plain_call(ti_cpu):
 
     fallback = _Launcher(plain)
     assert fallback(1) == 1 and fallback(2) == 2 and fallback._plain
+
+
+def test_default_cpu_threads():
+    from taichi_garment.runtime import default_cpu_threads
+
+    assert [default_cpu_threads(c) for c in (1, 2, 3, 8)] == [2, 4, 3, 8]
