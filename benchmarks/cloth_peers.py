@@ -24,11 +24,15 @@ Newton setups (``import newton``, device "cpu"; Warp runs CPU kernels on one thr
   coefficients are set to the stiffest stable values for the substep count (a far
   softer cloth than ours). ``--semi-substeps`` picks the substep counts (10 40).
 
-Observed on the 2-core development machine (Newton 1.8, Warp 1.20): XPBD blows up at the
-first sheet-on-sheet contact (two sheets suffice; one sheet, or XPBD without the particle
-grid, stays stable; softer springs, smaller radii, lower relaxation or friction did not
-help), and the semi-implicit stacks interpenetrate at 10, 40 and 80 substeps, so no
-Newton setup ends clean; the script then reports the speed-up over its fastest setup.
+Observed on the 2-core development machine (Newton 1.8, Warp 1.20, idle, 0.5 s simulated):
+ours 2.3 s wall per simulated second, clean; Newton XPBD 34 s, blows up at the first
+sheet-on-sheet contact (two sheets suffice; one sheet, or XPBD without the particle grid,
+stays stable; softer springs, smaller radii, lower relaxation or friction did not help);
+semi-implicit 5.2 s (10 substeps) and 19 s (40), both with layers crossing (also at 80);
+VBD 760 s, clean (min gap 9.1 mm): the only clean Newton setup, so the script reports
+x330 over it. The issue quoted VBD at "over 30 s" with another contact setup; ours asks
+VBD to keep our 9 mm contact thickness on 11 mm edges, which makes every vertex see many
+triangles.
 
 Each setup runs one frame first (Warp compiles kernels on first use, Taichi too) and
 then the drop from the start. ``--seconds`` simulated seconds per setup (default 0.5: the
@@ -199,8 +203,8 @@ def build_newton_vbd(num_cloths: int, setup: dict):
         # the extra reach of its contact detection.
         particle_self_contact_margin=2.0 * RADIUS, particle_self_contact_gap=0.5 * RADIUS,
         particle_topological_contact_filter_threshold=2,
-        # Self-contact detection before and after each step, not every iteration: ~1.5x
-        # faster here, and the stack still ends clean.
+        # Self-contact detection before and after each step, not every iteration (its
+        # cheapest setting; the stack still ends clean, and the drop costs the same).
         collision_frequency_type={
             newton.solvers.SolverBase.CollisionSlot.SOFT_SELF_CONTACT:
                 newton.solvers.SolverBase.CollisionFrequencyType.PRE_POST_INIT,
