@@ -708,9 +708,19 @@ class ShardDataset(Dataset):
 # --------------------------------------------------------------------------- stats CLI
 
 
-def dataset_stats(root: os.PathLike | str) -> dict[str, Any]:
+def _kind_groups(root: pathlib.Path) -> list[list[pathlib.Path]]:
+    """The dataset directories under ``root`` grouped by sample kind (a collector's output
+    holds a retrieval and an adaptation dataset side by side)."""
+    groups: dict[str, list[pathlib.Path]] = {}
+    for d in _dataset_dirs(root):
+        groups.setdefault(str(read_manifest(d).get("sample_kind")), []).append(d)
+    return list(groups.values())
+
+
+def dataset_stats(root: os.PathLike | str,
+                  dirs: Sequence[pathlib.Path] | None = None) -> dict[str, Any]:
     """Counts per scene, label balance, failure reasons and category mix (no clouds read)."""
-    dirs = _dataset_dirs(pathlib.Path(root))
+    dirs = list(dirs) if dirs is not None else _dataset_dirs(pathlib.Path(root))
     keys = ("label", "scene", "pile_seed", "reason", "categories")
     a, kind, npts = _load_dirs(dirs, keys, None)
     per_scene: dict[str, dict[str, Any]] = {}
@@ -772,14 +782,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     st.add_argument("--json", action="store_true", help="print the stats as JSON")
     args = p.parse_args(argv)
     try:
-        stats = dataset_stats(args.dir)
+        groups = _kind_groups(pathlib.Path(args.dir))
+        stats = [dataset_stats(g[0] if len(groups) > 1 and len(g) == 1 else args.dir, g)
+                 for g in groups]
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.json:
-        print(json.dumps(stats, indent=1))
+    if args.json:  # one object, or one per sample kind for a collector's output
+        print(json.dumps(stats[0] if len(stats) == 1 else stats, indent=1))
     else:
-        _print_stats(stats)
+        for st_ in stats:
+            _print_stats(st_)
     return 0
 
 

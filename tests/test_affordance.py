@@ -359,6 +359,15 @@ def test_dataset_split_by_pile_and_stats(tmp_path, rng, capsys):
     assert D.main(["stats", str(root)]) == 0
     out = capsys.readouterr().out
     assert "90 retrieval samples" in out and "tshirt" in out and "basket" in out
+    # A collector's output: a retrieval and an adaptation dataset side by side.
+    with D.ShardWriter(tmp_path / "run" / "adaptation", "adaptation") as w:
+        w.add(_adaptation_sample(rng, 0))
+    with D.ShardWriter(tmp_path / "run" / "retrieval", "retrieval") as w:
+        w.add(_retrieval_sample(rng, 0))
+    capsys.readouterr()
+    assert D.main(["stats", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "1 adaptation samples" in out and "1 retrieval samples" in out
     assert D.main(["stats", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no such dataset directory" in err
