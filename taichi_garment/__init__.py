@@ -14,7 +14,13 @@ is found, else the CPU) before building a Model::
     solver.step(state, state, control, 1 / 60)
 """
 
-from taichi_garment import colliders
+import os as _os
+
+# Taichi prints a banner to stdout when imported; the CLIs here print tables and JSON there.
+# ENABLE_TAICHI_HEADER_PRINT=1 brings it back.
+_os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+
+from taichi_garment import colliders  # noqa: E402
 from taichi_garment.builder import ClothMaterial, ModelBuilder, ModelData, SpringKind
 from taichi_garment.model import Control, Gripper, Model, State
 from taichi_garment.runtime import (

@@ -7,8 +7,10 @@ built in and refuses to run in a later one (see :func:`check_generation`).
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import os
+import sys
 
 import taichi as ti
 
@@ -90,7 +92,9 @@ def init(
     else:
         requested_ti = _TI_ARCH[requested]
     target = getattr(ti, requested_ti)
-    ti.init(arch=target, **kwargs)
+    # ti.init prints "Starting on arch=..." to stdout: keep stdout for the CLIs' output.
+    with contextlib.redirect_stdout(sys.stderr):
+        ti.init(arch=target, **kwargs)
     actual = ti.lang.impl.current_cfg().arch
     if requested not in (Arch.AUTO, Arch.CPU) and actual in (ti.x64, ti.arm64):
         raise RuntimeError(f"arch {requested.value!r} requested but Taichi found no such device")

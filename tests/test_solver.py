@@ -1,5 +1,7 @@
 """Physics of the cloth engine, asserted with tolerances."""
 
+import json
+import pathlib
 import pickle
 import subprocess
 import sys
@@ -23,6 +25,18 @@ def test_import_does_not_initialise_taichi():
     code = "import taichi_garment as tg; assert not tg.is_initialized(); print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_json_benchmark_output_is_pure_json():
+    # Taichi prints a banner and "Starting on arch" to stdout; --json consumers need JSON only.
+    bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "cloth_step.py"
+    out = subprocess.run(
+        [sys.executable, str(bench), "--arch", "cpu", "--cloths", "1", "--seconds", "0.05",
+         "--json"], capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out.stdout)
+    assert {r["contact"] for r in rows} == {True, False} and rows[0]["particles"] == 2025
 
 
 def test_unknown_arch_is_one_line_error():
