@@ -465,6 +465,8 @@ class EvalReport:
     timing: dict[str, dict[str, dict[str, Any]]]  # scene -> policy -> decision times
     heatmaps: dict[str, tuple[AffordancePolicy, Any, Any]]  # scene -> (policy, before, after)
     wall_time: float
+    # scene -> piles whose seed gave no acceptable pile (replaced by the next seed)
+    skipped: dict[str, list[dict[str, Any]]] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -474,7 +476,10 @@ class EvalReport:
             "seeds": {
                 "scheme": f"pile seed = {self.config.split.seed_base} + seed*{SEEDS_PER_RUN} "
                           f"+ episode; training piles use 63-bit hashed seeds",
-                "pile_seeds": self.config.pile_seeds(),
+                "pile_seeds": {scene: sorted({e["pile_seed"] for r in res.values()
+                                              for e in r["episodes"]})
+                               for scene, res in self.results.items()},
+                "skipped": self.skipped,
             },
             "results": self.results,
             "timing": {"wall_s": round(self.wall_time, 3), "per_policy": self.timing},
@@ -493,6 +498,7 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     results: dict[str, dict[str, dict[str, Any]]] = {}
     timing: dict[str, dict[str, dict[str, Any]]] = {}
     heatmaps: dict[str, tuple[AffordancePolicy, Any, Any]] = {}
+    skipped: dict[str, list[dict[str, Any]]] = {}
     seeds = config.pile_seeds()
     for scene in config.scenes:
         env = _make_env(config, scene)
@@ -509,8 +515,8 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
         figure_policy = (full or learned or [None])[0] if config.figures else None
         episodes: dict[str, list] = {name: [] for name in policies}
         times: dict[str, list[float]] = {name: [] for name in policies}
-        for i, pile_seed in enumerate(seeds):
-            env.reset(seed=pile_seed)
+        skipped[scene] = []
+        for i, pile_seed in enumerate(_built_piles(config, env, skipped[scene], progress)):
             snap = env.snapshot()
             for name, policy in policies.items():
                 env.restore(snap)  # the first policy too: all start from the restored state
@@ -528,7 +534,35 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
         results[scene] = {name: {**summarise(eps), "episodes": eps}
                           for name, eps in episodes.items()}
         timing[scene] = {name: _timing(t) for name, t in times.items()}
-    return EvalReport(config, results, timing, heatmaps, time.perf_counter() - start)
+    return EvalReport(config, results, timing, heatmaps, time.perf_counter() - start, skipped)
+
+
+def _built_piles(config: EvalConfig, env, skipped: list[dict[str, Any]],
+                 progress: Callable[[str], None] | None):
+    """Reset ``env`` to ``config.episodes`` piles in turn, yielding each pile seed.
+
+    Seeds come in order from the run's block; one whose pile cannot be built (PileError:
+    no acceptable pile in the generator's attempts) is recorded in ``skipped`` and the next
+    seed of the block takes its place, the same for every policy (the comparison stays
+    paired)."""
+    from scenes.pile import PileError
+
+    built, k = 0, 0
+    while built < config.episodes:
+        if k >= SEEDS_PER_RUN:
+            raise EvalError(f"only {built} of {config.episodes} piles could be built from "
+                            f"the {SEEDS_PER_RUN} seeds of run seed {config.seed}")
+        seed = eval_pile_seed(config.seed, k, config.split)
+        k += 1
+        try:
+            env.reset(seed=seed)
+        except PileError as e:
+            skipped.append({"pile_seed": seed, "reason": str(e)})
+            if progress:
+                progress(f"pile {seed} skipped: {e}")
+            continue
+        built += 1
+        yield seed
 
 
 # --------------------------------------------------------------------------- reports
@@ -581,6 +615,11 @@ def _markdown(report: EvalReport) -> str:
     ]
     if c.held_out_category:
         head.insert(3, f"Piles of the held-out category `{c.held_out_category}` only.")
+    for scene, skipped in report.skipped.items():
+        if skipped:
+            seeds = ", ".join(str(x["pile_seed"]) for x in skipped)
+            head.insert(-1, f"{scene}: {len(skipped)} seed(s) gave no acceptable pile and were "
+                            f"replaced by the next ones: {seeds}.")
     rows = [list(_COLUMNS)] + _rows(report)
     table = ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(_COLUMNS)]
     table += ["| " + " | ".join(r) + " |" for r in rows[1:]]

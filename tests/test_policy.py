@@ -335,3 +335,26 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
     assert a == b
     assert a["seeds"]["pile_seeds"] == [EVAL_SEED_BASE + 3000]
     assert set(a["results"]["sofa"]) == {"no-pick", "where2act"}
+
+
+def test_unbuildable_pile_is_replaced_by_the_next_seed(ti_cpu, tmp_path, monkeypatch):
+    from scenes.env import GarmentPileEnv
+    from scenes.pile import PileError
+
+    cfg = _small(["heuristic", "random"], step_budget=1, out=str(tmp_path))
+    bad = cfg.pile_seeds()[0]
+    real_reset = GarmentPileEnv.reset
+
+    def reset(self, *args, seed=None, **kw):
+        if seed == bad:
+            raise PileError("no acceptable sofa pile in 6 attempts (test)")
+        return real_reset(self, *args, seed=seed, **kw)
+
+    monkeypatch.setattr(GarmentPileEnv, "reset", reset)
+    report = evaluate(cfg)
+    assert report.skipped["sofa"] == [
+        {"pile_seed": bad, "reason": "no acceptable sofa pile in 6 attempts (test)"}]
+    used = {e["pile_seed"] for r in report.results["sofa"].values() for e in r["episodes"]}
+    assert used == {eval_pile_seed(cfg.seed, 1)}  # the next seed, for both policies
+    assert report.to_dict()["seeds"]["skipped"]["sofa"][0]["pile_seed"] == bad
+    assert "replaced by the next ones" in write_report(report, tmp_path)["markdown"].read_text()
