@@ -361,6 +361,9 @@ class EpisodeEnd(enum.Enum):
     RETRIEVAL_FAILED = "retrieval_failed"
     STEP_BUDGET = "step_budget"
     DIVERGED = "diverged"
+    # Garments are left but the camera sees none of them (an adaptation moved them out of
+    # view): no policy can act on an empty cloud.
+    NOTHING_VISIBLE = "nothing_visible"
 
 
 @dataclasses.dataclass
@@ -380,7 +383,11 @@ def run_episode(env, policy: Policy, capture: _Capture | None = None
     steps, times = [], []
     if capture is not None:
         capture.before = obs
+    blind = False
     while not env.done:
+        if len(obs.points) == 0:
+            blind = True
+            break
         t0 = time.perf_counter()
         action = policy.act(obs)
         times.append(time.perf_counter() - t0)
@@ -401,6 +408,8 @@ def run_episode(env, policy: Policy, capture: _Capture | None = None
     last = steps[-1] if steps else None
     if last is not None and last["reason"] == "diverged":
         end = EpisodeEnd.DIVERGED
+    elif blind:
+        end = EpisodeEnd.NOTHING_VISIBLE
     elif len(getattr(env, "garments_left_ids", (1,))) == 0:
         end = EpisodeEnd.CLEARED
     elif last is not None and last["kind"] == "retrieve" and not last["success"]:

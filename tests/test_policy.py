@@ -23,6 +23,7 @@ from affordance.evaluate import (
     find_checkpoints,
     format_table,
     main,
+    run_episode,
     summarise,
     wilson_interval,
     write_report,
@@ -272,6 +273,33 @@ def test_summary_counts_retrievals():
     assert (s["successes"], s["retrievals"], s["adaptations"]) == (1, 2, 1)
     assert s["failure_reasons"] == {"others_dragged_out": 1}
     assert s["ci95"] == pytest.approx(wilson_interval(1, 2), abs=1e-6)
+
+
+def test_episode_ends_when_nothing_is_visible():
+    # An adaptation can move every garment out of the camera's view: the episode ends
+    # (end "nothing_visible") instead of the policy failing on an empty cloud.
+    class Blind:
+        done = False
+        garments_left_ids = (0, 1)
+
+        def __init__(self):
+            self.views = [np.random.default_rng(0).random((64, 3)), np.zeros((0, 3))]
+
+        def observe(self):
+            return type("Obs", (), {"points": self.views.pop(0)})()
+
+        def pick_place(self, pick, place):
+            from scenes.env import OutcomeReason
+
+            return type("Outcome", (), {"success": True, "reason": OutcomeReason.SUCCESS,
+                                        "target": None, "moved_out": [], "sim_time": 1.0})()
+
+    class PickPlaceOnce:
+        def act(self, obs):
+            return Action.pick_place(obs.points[0], obs.points[1])
+
+    record, times = run_episode(Blind(), PickPlaceOnce())
+    assert record["end"] == "nothing_visible" and len(record["steps"]) == 1 and len(times) == 1
 
 
 # --------------------------------------------------------------------------- simulated
