@@ -361,7 +361,8 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
         outs.append(json.loads((tmp_path / run / "results.json").read_text()))
     a, b = ({k: v for k, v in o.items() if k != "timing"} for o in outs)
     assert a == b
-    assert a["seeds"]["pile_seeds"] == [EVAL_SEED_BASE + 3000]
+    assert a["seeds"]["pile_seeds"] == {"sofa": [EVAL_SEED_BASE + 3000]}
+    assert a["seeds"]["skipped"] == {"sofa": []}
     assert set(a["results"]["sofa"]) == {"no-pick", "where2act"}
 
 
