@@ -48,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from taichi_garment.atomic import atomic_write_text
+
 from .data import (
     MANIFEST,
     AdaptationSample,
@@ -413,15 +415,6 @@ def _ray_cpus(address: str | None) -> int:
 # --------------------------------------------------------------------------- writing
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 @dataclasses.dataclass
 class CollectStats:
     """What a run did. ``attempts`` counts executed actions (retrieval and pick-place)."""
@@ -522,7 +515,7 @@ class _Sink:
                 wrote_skip = True
         if wrote_skip:
             text = json.dumps({"format": SKIPPED_FORMAT, "piles": self.skipped}, indent=1)
-            _atomic_write_text(self.root / SKIPPED, text)
+            atomic_write_text(self.root / SKIPPED, text)
 
     def close(self) -> None:
         for w in self.writers.values():

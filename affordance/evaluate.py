@@ -61,6 +61,8 @@ from typing import Any
 
 import numpy as np
 
+from taichi_garment.atomic import atomic_write_text
+
 from .modules import AffordanceModel, ModuleKind
 from .policy import (
     Action,
@@ -635,26 +637,13 @@ def _markdown(report: EvalReport) -> str:
     return "\n".join(head + table) + "\n"
 
 
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def write_report(report: EvalReport, out: os.PathLike | str) -> dict[str, pathlib.Path]:
     """``results.json`` and ``results.md`` (and figures if configured) under ``out``."""
     out = pathlib.Path(out)
     paths = {"json": out / "results.json", "markdown": out / "results.md"}
-    _atomic_write(paths["json"], json.dumps(report.to_dict(), indent=1, sort_keys=True) + "\n")
-    _atomic_write(paths["markdown"], _markdown(report))
+    atomic_write_text(paths["json"],
+                      json.dumps(report.to_dict(), indent=1, sort_keys=True) + "\n")
+    atomic_write_text(paths["markdown"], _markdown(report))
     if report.config.figures:
         from .figures import make_figures
 

@@ -25,6 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
 import numpy as np  # noqa: E402
 
+from taichi_garment.atomic import atomic_write  # noqa: E402
+
 __all__ = ["view_basis", "project", "affordance_heatmaps", "success_bars", "rounds_curve",
            "make_figures"]
 
@@ -49,16 +51,10 @@ def project(points: np.ndarray, basis: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def _save(fig, path: os.PathLike | str) -> pathlib.Path:
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)  # a reader never sees half a PNG
+    try:  # a reader never sees half an image
+        return atomic_write(path, lambda f: fig.savefig(f, dpi=110, format=path.suffix[1:]))
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def affordance_heatmaps(rows: Sequence[tuple[str, Any]], path: os.PathLike | str, *,

@@ -32,6 +32,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from taichi_garment.atomic import atomic_write
+
 from .collect import CollectConfig, CollectError, collect, pile_seed
 from .data import DataError
 
@@ -101,9 +103,7 @@ def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, tit
     fig.colorbar(sc, ax=ax, shrink=0.7, label="predicted retrieval affordance")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
 def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int):
@@ -171,10 +171,8 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     save_heatmap(heatmap, obs.points, scores,
                  f"{scene} pile {s}: A_retrieve in [{scores.min():.2f}, {scores.max():.2f}],"
                  f" P_high {p_high:.2f}", view=(cam.pitch_deg, cam.yaw_deg + 180.0))
-    tmp = npz.with_name(f".{npz.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, points=obs.points, scores=scores, pile_seed=np.int64(s))
-    os.replace(tmp, npz)
+    atomic_write(npz, lambda f: np.savez(f, points=obs.points, scores=scores,
+                                         pile_seed=np.int64(s)))
     return PipelineResult(data=data / "retrieval", checkpoint=result.last_checkpoint,
                           heatmap=heatmap, heatmap_data=npz, samples=len(labels),
                           success_ratio=float(labels.mean()) if len(labels) else float("nan"),
