@@ -569,14 +569,15 @@ def _begin_iteration(
 
 @ti.func
 def _finish_particle(
-    i, with_contact: ti.template(), x: ti.template(), v: ti.template(), x_prev: ti.template(),
-    w: ti.template(), dx: ti.template(), props: ti.template(), ops: ti.template(),
+    i, with_contact: ti.template(), correction, x: ti.template(), v: ti.template(),
+    x_prev: ti.template(), w: ti.template(), props: ti.template(), ops: ti.template(),
     prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(),
     coll_f: ti.template(), num_colliders, inv_h,
 ):
-    """Last contact correction, collider push-out with friction, v = (x - x_prev) / h."""
+    """Last contact ``correction`` (m), collider push-out with friction,
+    v = (x - x_prev) / h."""
     if ti.static(with_contact):
-        x[i] = x[i] + dx[i]
+        x[i] = x[i] + correction
     _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
              num_colliders)
     v[i] = (x[i] - x_prev[i]) * inv_h
@@ -654,7 +655,7 @@ def substep_colored(
         if ti.static(it >= contact_from):
             _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
     for i in x:
-        _finish_particle(i, contact_from < iterations, x, v, x_prev, w, dx, props, ops,
+        _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, w, props, ops,
                          prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
 
 
@@ -756,12 +757,12 @@ def substep_partitioned(
         lo = vec3(1e30)
         hi = vec3(-1e30)
         for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
+            corr = vec3(0.0)
             if ti.static(contact_from < iterations):
-                x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
-                                                  relaxation)
-            _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
-                     num_colliders)
-            v[i] = (x[i] - x_prev[i]) * inv_h
+                corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
+                                           relaxation)
+            _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, w, props, ops,
+                             prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
             if ti.static(contact_from < iterations):
                 lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
         boxes[DISP_LO, b] = lo
