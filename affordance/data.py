@@ -582,7 +582,11 @@ def cloud_batches(
     """
     clouds = np.unique(cloud_ids)
     order = clouds[torch.randperm(len(clouds), generator=generator).numpy()]
-    members = {int(c): np.flatnonzero(cloud_ids == c).tolist() for c in clouds}
+    # Sample indices grouped by cloud in one sort (stable: index order within a cloud).
+    by_cloud = np.argsort(cloud_ids, kind="stable")
+    bounds = np.searchsorted(cloud_ids[by_cloud], clouds)
+    ends = np.append(bounds[1:], len(by_cloud))
+    members = {int(c): by_cloud[lo:hi].tolist() for c, lo, hi in zip(clouds, bounds, ends)}
     batches, current = [], []
     for c in order:
         current.extend(members[int(c)])
