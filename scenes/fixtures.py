@@ -14,9 +14,9 @@ import math
 import numpy as np
 
 from scenes.config import FixtureKind
-from taichi_garment.colliders import (
+from taichi_garment.colliders import Collider
+from taichi_garment.geometry import (
     Box,
-    Collider,
     Cylinder,
     HollowCylinder,
     Plane,

@@ -1,12 +1,8 @@
-"""Signed-distance scene colliders: numpy reference shapes and their Taichi evaluation.
+"""Scene colliders: shapes with friction, packed for the solver, evaluated in Taichi.
 
-Shapes are frozen dataclasses built without Taichi (worker processes and scene scripts
-can make them before ``taichi_garment.init``). Every shape gives, in world metres:
-
-* ``sdf(points (N,3)) -> (N,)``: signed distance, negative inside the solid;
-* ``sdf_grad(points (N,3)) -> (N,3)``: unit outward gradient (analytic);
-* ``aabb() -> (lo (3,), hi (3,))`` or ``None`` where unbounded (planes);
-* ``mesh(...) -> trimesh.Trimesh``: a triangle mesh in the world frame for rendering.
+A :class:`Collider` is a :mod:`taichi_garment.geometry` shape (numpy reference SDF, CSG,
+mesh grids) plus Coulomb friction. The shape classes are re-exported here, so a scene can
+write ``colliders.Collider(colliders.Plane(...))``.
 
 :class:`ColliderSet` packs a list of :class:`Collider` into flat numpy arrays and
 :meth:`ColliderSet.upload` turns them into ``ti.ndarray`` (not fields: several models must
@@ -55,9 +51,31 @@ from collections.abc import Sequence
 
 import numpy as np
 import taichi as ti
-import trimesh
 
 from taichi_garment import runtime
+from taichi_garment.geometry import (
+    DIRECTION_EPS,
+    IDENTITY,
+    Box,
+    Capsule,
+    Cylinder,
+    GridSDF,
+    HollowCylinder,
+    Intersection,
+    Plane,
+    RoundedBox,
+    Shape,
+    Sphere,
+    Subtraction,
+    Transform,
+    Union,
+    intersection,
+    marching_tetrahedra,
+    mesh_signed_distance,
+    subtract,
+    union,
+)
+from taichi_garment.validation import as_points, require
 
 MAX_STACK = 8
 """Deepest CSG operand stack a collider program may need (Taichi local array size)."""
@@ -67,7 +85,7 @@ PRIM_F_WIDTH = 20
 COLL_F_WIDTH = 8
 _PARAM = 12  # first parameter column of prim_f
 _BIG = 1.0e30  # "unbounded" distance/aabb in float32 kernels
-_EPS = 1.0e-12  # below this a direction is undefined (point on an axis/centre)
+_EPS = DIRECTION_EPS  # the Taichi funcs' copy: Taichi folds module globals into kernels
 
 
 class PrimitiveType(enum.IntEnum):
@@ -107,1041 +125,6 @@ _OP_INTERSECT = int(Op.INTERSECT)
 _OP_SUBTRACT = int(Op.SUBTRACT)
 
 
-def _require(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ValueError(msg)
-
-
-def _vec3(value, name: str) -> tuple[float, float, float]:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    ok = arr.shape == (3,) and bool(np.all(np.isfinite(arr)))
-    _require(ok, f"{name} must be 3 finite floats")
-    return (float(arr[0]), float(arr[1]), float(arr[2]))
-
-
-def _positive(value, name: str) -> float:
-    v = float(value)
-    _require(math.isfinite(v) and v > 0, f"{name} must be a finite float > 0 m")
-    return v
-
-
-def _points(points) -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 1:
-        p = p.reshape(1, 3)
-    _require(p.ndim == 2 and p.shape[1] == 3, f"points must have shape (N, 3), got {p.shape}")
-    return p
-
-
-# --------------------------------------------------------------------------------------
-# Rigid transforms
-
-
-@dataclasses.dataclass(frozen=True)
-class Transform:
-    """Rigid transform local -> world: ``p_world = rotation @ p_local + position``.
-
-    Attributes:
-        position: translation, m, 3 floats.
-        rotation: proper rotation matrix (3, 3), stored as nested tuples (row-major).
-    """
-
-    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation: tuple[tuple[float, float, float], ...] = (
-        (1.0, 0.0, 0.0),
-        (0.0, 1.0, 0.0),
-        (0.0, 0.0, 1.0),
-    )
-
-    def __post_init__(self):
-        object.__setattr__(self, "position", _vec3(self.position, "position"))
-        r = np.asarray(self.rotation, dtype=np.float64)
-        _require(r.shape == (3, 3) and bool(np.all(np.isfinite(r))), "rotation must be 3x3")
-        # Tolerance admits float32 round trips and user-typed matrices, not shears.
-        _require(
-            np.allclose(r @ r.T, np.eye(3), atol=1e-5) and np.linalg.det(r) > 0,
-            "rotation must be orthonormal with det +1",
-        )
-        object.__setattr__(self, "rotation", tuple(tuple(float(x) for x in row) for row in r))
-
-    @property
-    def R(self) -> np.ndarray:
-        """Rotation matrix (3, 3)."""
-        return np.array(self.rotation, dtype=np.float64)
-
-    @property
-    def t(self) -> np.ndarray:
-        """Translation (3,), m."""
-        return np.array(self.position, dtype=np.float64)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """Homogeneous matrix (4, 4)."""
-        m = np.eye(4)
-        m[:3, :3] = self.R
-        m[:3, 3] = self.t
-        return m
-
-    @staticmethod
-    def identity() -> "Transform":
-        return Transform()
-
-    @staticmethod
-    def from_translation(x: float, y: float, z: float) -> "Transform":
-        return Transform(position=(x, y, z))
-
-    @staticmethod
-    def from_axis_angle(axis, angle: float, position=(0.0, 0.0, 0.0)) -> "Transform":
-        """Rotation by ``angle`` (rad, right-handed) about ``axis`` (3,), then translation (m)."""
-        a = np.asarray(axis, dtype=np.float64).reshape(3)
-        n = np.linalg.norm(a)
-        _require(n > 0, "axis must be non-zero")
-        x, y, z = a / n
-        c, s = math.cos(angle), math.sin(angle)
-        k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-        r = c * np.eye(3) + s * k + (1 - c) * np.outer(a / n, a / n)
-        return Transform(position=position, rotation=r)
-
-    @staticmethod
-    def from_euler_xyz(rx: float, ry: float, rz: float, position=(0.0, 0.0, 0.0)) -> "Transform":
-        """Extrinsic x, then y, then z rotations (rad): ``R = Rz @ Ry @ Rx``."""
-        rot = (
-            Transform.from_axis_angle((0, 0, 1), rz).R
-            @ Transform.from_axis_angle((0, 1, 0), ry).R
-            @ Transform.from_axis_angle((1, 0, 0), rx).R
-        )
-        return Transform(position=position, rotation=rot)
-
-    def compose(self, other: "Transform") -> "Transform":
-        """``self ∘ other``: apply ``other`` first, then ``self``."""
-        return Transform(position=self.R @ other.t + self.t, rotation=self.R @ other.R)
-
-    def inverse(self) -> "Transform":
-        return Transform(position=-(self.R.T @ self.t), rotation=self.R.T)
-
-    def apply(self, points) -> np.ndarray:
-        """Local -> world for points (N, 3), m."""
-        return _points(points) @ self.R.T + self.t
-
-    def inverse_apply(self, points) -> np.ndarray:
-        """World -> local for points (N, 3), m."""
-        return (_points(points) - self.t) @ self.R
-
-    def apply_vectors(self, vectors) -> np.ndarray:
-        """Rotate directions (N, 3) local -> world (no translation)."""
-        return _points(vectors) @ self.R.T
-
-
-_IDENTITY = Transform()
-
-
-# --------------------------------------------------------------------------------------
-# Shapes: numpy reference
-
-
-class Shape:
-    """Base of all shapes. Subclasses define ``transform`` and the ``_local_*`` hooks."""
-
-    transform: Transform
-
-    def _local_sdf_grad(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
-
-    def _local_aabb(self) -> tuple[np.ndarray, np.ndarray] | None:
-        raise NotImplementedError
-
-    def sdf_and_grad(self, points) -> tuple[np.ndarray, np.ndarray]:
-        """Signed distance (N,) m and unit outward gradient (N, 3) at world points (N, 3)."""
-        p = _points(points)
-        d, g = self._local_sdf_grad(self.transform.inverse_apply(p))
-        return d, g @ self.transform.R.T
-
-    def sdf(self, points) -> np.ndarray:
-        """Signed distance (N,), m, negative inside, at world points (N, 3) m."""
-        return self.sdf_and_grad(points)[0]
-
-    def sdf_grad(self, points) -> np.ndarray:
-        """Unit outward gradient (N, 3) of :meth:`sdf` at world points (N, 3) m."""
-        return self.sdf_and_grad(points)[1]
-
-    def aabb(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """World axis-aligned bounds ``(lo (3,), hi (3,))`` in m, ``None`` if unbounded."""
-        box = self._local_aabb()
-        if box is None:
-            return None
-        return _transform_aabb(self.transform, box)
-
-    def transformed(self, pose: "Transform") -> "Shape":
-        """The same shape moved rigidly by ``pose`` (world frame): ``pose ∘ transform``."""
-        return dataclasses.replace(self, transform=pose.compose(self.transform))
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        """Triangle mesh in the world frame (vertices in m)."""
-        return self._marching_mesh(resolution=resolution, **kwargs)
-
-    def _marching_mesh(
-        self,
-        resolution: int = 48,
-        *,
-        voxel_size: float | None = None,
-        bounds=None,
-        project: bool = True,
-    ) -> trimesh.Trimesh:
-        """Mesh of the zero level set by marching tetrahedra over the AABB.
-
-        Args:
-            resolution: cells along the longest AABB side (ignored if voxel_size is given).
-            voxel_size: cell size, m.
-            bounds: ``(lo (3,), hi (3,))`` world box, m; required for unbounded shapes
-                (where it cuts the surface the mesh is open).
-            project: move vertices onto the level set by Newton steps along the gradient.
-        """
-        box = self.aabb() if bounds is None else tuple(np.asarray(b, float) for b in bounds)
-        _require(box is not None, f"{type(self).__name__} is unbounded: pass bounds=(lo, hi)")
-        lo, hi = box
-        if voxel_size is None:
-            voxel_size = float(np.max(hi - lo)) / max(int(resolution), 2)
-        h = _positive(voxel_size, "voxel_size")
-        # Two cells of margin keep the surface off the sampling box so the mesh closes.
-        lo = lo - 2 * h
-        dims = np.ceil((hi + 2 * h - lo) / h).astype(int) + 1
-        axes = [lo[i] + h * np.arange(dims[i]) for i in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        values = self.sdf(pts).reshape(dims)
-        verts, faces = marching_tetrahedra(values, lo, h)
-        if project and len(verts):
-            for _ in range(4):
-                d, g = self.sdf_and_grad(verts)
-                verts = verts - np.clip(d, -h, h)[:, None] * g
-        return trimesh.Trimesh(verts, faces, process=False)
-
-
-def _transform_aabb(tf: Transform, box) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = (np.asarray(b, dtype=np.float64) for b in box)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])])
-    w = tf.apply(corners)
-    return w.min(axis=0), w.max(axis=0)
-
-
-def _sign(x: np.ndarray) -> np.ndarray:
-    # Zero counts as positive so numpy and Taichi pick the same side on symmetry planes.
-    return np.where(x >= 0, 1.0, -1.0)
-
-
-def _box_sdf_grad(q: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = len(q)
-    s = _sign(q)
-    d = np.abs(q) - b
-    out = np.maximum(d, 0.0)
-    lo = np.linalg.norm(out, axis=1)
-    outside = lo > 0
-    ax = np.argmax(d, axis=1)
-    rows = np.arange(n)
-    val = np.where(outside, lo, d[rows, ax])
-    g_in = np.zeros_like(q)
-    g_in[rows, ax] = s[rows, ax]
-    g_out = out / np.where(outside, lo, 1.0)[:, None] * s
-    return val, np.where(outside[:, None], g_out, g_in)
-
-
-def _radial(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance from the local z axis (N,) and the unit radial direction (N, 2)."""
-    rho = np.hypot(q[:, 0], q[:, 1])
-    ok = rho > _EPS
-    u = np.where(ok[:, None], q[:, :2] / np.where(ok, rho, 1.0)[:, None], [1.0, 0.0])
-    return rho, u
-
-
-def _lift_radial(g2: np.ndarray, u: np.ndarray, sz: np.ndarray | None = None) -> np.ndarray:
-    """(radial, axial) gradient (N, 2) -> local 3-D gradient (N, 3)."""
-    gz = g2[:, 1] if sz is None else g2[:, 1] * sz
-    return np.stack([g2[:, 0] * u[:, 0], g2[:, 0] * u[:, 1], gz], axis=1)
-
-
-def _hollow_segments(ri: float, ro: float, h: float, t: float) -> np.ndarray:
-    """Boundary of the drum's (rho, z) profile as 5 segments (5, 2, 2); the axis is open."""
-    v = np.array([[0, -h], [ro, -h], [ro, h], [ri, h], [ri, -h + t], [0, -h + t]], float)
-    return np.stack([v[:-1], v[1:]], axis=1)
-
-
-@dataclasses.dataclass(frozen=True)
-class Plane(Shape):
-    """Half-space ``dot(normal, p) <= offset`` (local frame) is solid.
-
-    Attributes:
-        normal: outward normal (3,), normalised on construction.
-        offset: signed distance of the plane from the local origin along normal, m.
-    """
-
-    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    offset: float = 0.0
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        n = np.asarray(_vec3(self.normal, "normal"))
-        _require(np.linalg.norm(n) > 0, "normal must be non-zero")
-        object.__setattr__(self, "normal", _vec3(n / np.linalg.norm(n), "normal"))
-        object.__setattr__(self, "offset", float(self.offset))
-
-    def _local_sdf_grad(self, q):
-        n = np.asarray(self.normal)
-        return q @ n - self.offset, np.broadcast_to(n, q.shape).copy()
-
-    def _local_aabb(self):
-        return None
-
-    def mesh(self, resolution: int = 1, *, size: float = 6.0, center=None) -> trimesh.Trimesh:
-        """Square patch of side ``size`` m, ``resolution`` cells per side, centred on the
-        projection of ``center`` (world, m; default the local origin) onto the plane."""
-        n = np.asarray(self.normal)
-        helper = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-        u = np.cross(n, helper)
-        u /= np.linalg.norm(u)
-        v = np.cross(n, u)
-        c = np.zeros(3) if center is None else self.transform.inverse_apply(center)[0]
-        c = c - (c @ n - self.offset) * n
-        k = max(int(resolution), 1)
-        s = np.linspace(-size / 2, size / 2, k + 1)
-        a, b = np.meshgrid(s, s, indexing="ij")
-        verts = c + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
-        idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
-        q0, q1, q2, q3 = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
-        # (u, v, n) is right-handed, so counter-clockwise in (u, v) faces +n.
-        faces = np.concatenate([np.stack([q0, q1, q2], -1).reshape(-1, 3),
-                                np.stack([q0, q2, q3], -1).reshape(-1, 3)])
-        return trimesh.Trimesh(self.transform.apply(verts), faces, process=False)
-
-
-@dataclasses.dataclass(frozen=True)
-class Box(Shape):
-    """Solid box. ``half_extents`` (3,), m, along the local axes."""
-
-    half_extents: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        he = _vec3(self.half_extents, "half_extents")
-        _require(min(he) > 0, "half_extents must be > 0 m")
-        object.__setattr__(self, "half_extents", he)
-
-    def _local_sdf_grad(self, q):
-        return _box_sdf_grad(q, np.asarray(self.half_extents))
-
-    def _local_aabb(self):
-        he = np.asarray(self.half_extents)
-        return -he, he
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        m = trimesh.creation.box(extents=2 * np.asarray(self.half_extents))
-        m.apply_transform(self.transform.matrix)
-        return m
-
-
-@dataclasses.dataclass(frozen=True)
-class RoundedBox(Shape):
-    """Box with edges and corners rounded by ``radius``.
-
-    Attributes:
-        half_extents: outer half extents (3,), m (the rounding stays inside them).
-        radius: edge radius, m, 0 <= radius <= min(half_extents).
-    """
-
-    half_extents: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    radius: float = 0.05
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        he = _vec3(self.half_extents, "half_extents")
-        _require(min(he) > 0, "half_extents must be > 0 m")
-        r = float(self.radius)
-        _require(0 <= r <= min(he), "radius must be in [0, min(half_extents)] m")
-        object.__setattr__(self, "half_extents", he)
-        object.__setattr__(self, "radius", r)
-
-    def _local_sdf_grad(self, q):
-        d, g = _box_sdf_grad(q, np.asarray(self.half_extents) - self.radius)
-        return d - self.radius, g
-
-    def _local_aabb(self):
-        he = np.asarray(self.half_extents)
-        return -he, he
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        """Subdivided box whose points are pushed radially off the inner core box."""
-        he = np.asarray(self.half_extents)
-        m = trimesh.creation.box(extents=2 * he)
-        for _ in range(max(1, int(round(math.log2(max(resolution, 2) / 2))))):
-            m = m.subdivide()
-        m.merge_vertices()
-        core = he - self.radius
-        v = m.vertices
-        c = np.clip(v, -core, core)
-        off = v - c
-        n = off / np.linalg.norm(off, axis=1, keepdims=True)
-        out = trimesh.Trimesh(c + self.radius * n, m.faces, process=False)
-        out.apply_transform(self.transform.matrix)
-        return out
-
-
-@dataclasses.dataclass(frozen=True)
-class Sphere(Shape):
-    """Solid ball of ``radius`` m centred at the local origin."""
-
-    radius: float = 0.5
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
-
-    def _local_sdf_grad(self, q):
-        n = np.linalg.norm(q, axis=1)
-        ok = n > _EPS
-        g = np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], [0.0, 0.0, 1.0])
-        return n - self.radius, g
-
-    def _local_aabb(self):
-        r = np.full(3, self.radius)
-        return -r, r
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        # An icosphere of subdivision s has about 5 * 2**s edges around a great circle.
-        sub = int(np.clip(round(math.log2(max(resolution, 5) / 5)), 1, 6))
-        m = trimesh.creation.icosphere(subdivisions=sub, radius=self.radius)
-        m.apply_transform(self.transform.matrix)
-        return m
-
-
-@dataclasses.dataclass(frozen=True)
-class Capsule(Shape):
-    """Segment ``z in [-half_height, half_height]`` on the local z axis, swept by ``radius``.
-
-    Attributes:
-        radius: m.
-        half_height: half length of the core segment, m (total length 2*(h + r)).
-    """
-
-    radius: float = 0.1
-    half_height: float = 0.5
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
-        hh = float(self.half_height)
-        _require(math.isfinite(hh) and hh >= 0, "half_height must be >= 0 m")
-        object.__setattr__(self, "half_height", hh)
-
-    def _local_sdf_grad(self, q):
-        v = q.copy()
-        v[:, 2] -= np.clip(q[:, 2], -self.half_height, self.half_height)
-        n = np.linalg.norm(v, axis=1)
-        ok = n > _EPS
-        g = np.where(ok[:, None], v / np.where(ok, n, 1.0)[:, None], [1.0, 0.0, 0.0])
-        return n - self.radius, g
-
-    def _local_aabb(self):
-        r, h = self.radius, self.half_height
-        return np.array([-r, -r, -h - r]), np.array([r, r, h + r])
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        r, h = self.radius, self.half_height
-        k = max(resolution // 4, 2)
-        a = np.linspace(-np.pi / 2, 0, k + 1)
-        low = np.stack([r * np.cos(a), -h + r * np.sin(a)], 1)
-        high = np.stack([r * np.cos(-a[::-1]), h + r * np.sin(-a[::-1])], 1)
-        return _revolve(np.concatenate([low, high]), resolution, self.transform)
-
-
-@dataclasses.dataclass(frozen=True)
-class Cylinder(Shape):
-    """Solid cylinder about the local z axis. ``radius`` and ``half_height`` in m."""
-
-    radius: float = 0.5
-    half_height: float = 0.5
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
-        object.__setattr__(self, "half_height", _positive(self.half_height, "half_height"))
-
-    def _local_sdf_grad(self, q):
-        rho, u = _radial(q)
-        d2 = np.stack([rho - self.radius, np.abs(q[:, 2]) - self.half_height], 1)
-        out = np.maximum(d2, 0.0)
-        lo = np.linalg.norm(out, axis=1)
-        outside = lo > 0
-        radial_wins = d2[:, 0] >= d2[:, 1]
-        g_in = np.stack([radial_wins, ~radial_wins], 1).astype(float)
-        g2 = np.where(outside[:, None], out / np.where(outside, lo, 1.0)[:, None], g_in)
-        val = np.where(outside, lo, d2.max(axis=1))
-        return val, _lift_radial(g2, u, _sign(q[:, 2]))
-
-    def _local_aabb(self):
-        r, h = self.radius, self.half_height
-        return np.array([-r, -r, -h]), np.array([r, r, h])
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        r, h = self.radius, self.half_height
-        prof = np.array([[0, -h], [r, -h], [r, h], [0, h]], float)
-        return _revolve(prof, resolution, self.transform)
-
-
-@dataclasses.dataclass(frozen=True)
-class HollowCylinder(Shape):
-    """Drum: cylindrical shell about local z with a closed bottom at -z, open at +z.
-
-    The solid is ``{rho <= outer, |z| <= h} minus {rho < inner, z > -h + bottom_thickness}``;
-    the cavity (and everything above the open end) is free space.
-
-    Attributes:
-        inner_radius: cavity radius, m.
-        outer_radius: outer wall radius, m (> inner_radius).
-        half_height: half the drum's total height, m.
-        bottom_thickness: thickness of the closed bottom, m (< 2 * half_height).
-    """
-
-    inner_radius: float = 0.25
-    outer_radius: float = 0.27
-    half_height: float = 0.3
-    bottom_thickness: float = 0.02
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        ri = _positive(self.inner_radius, "inner_radius")
-        ro = _positive(self.outer_radius, "outer_radius")
-        h = _positive(self.half_height, "half_height")
-        t = _positive(self.bottom_thickness, "bottom_thickness")
-        _require(ri < ro, "inner_radius must be < outer_radius")
-        _require(t < 2 * h, "bottom_thickness must be < 2 * half_height")
-        for name, v in (("inner_radius", ri), ("outer_radius", ro), ("half_height", h),
-                        ("bottom_thickness", t)):
-            object.__setattr__(self, name, v)
-
-    def _local_sdf_grad(self, q):
-        ri, ro, h, t = self.inner_radius, self.outer_radius, self.half_height, self.bottom_thickness
-        rho, u = _radial(q)
-        x = np.stack([rho, q[:, 2]], 1)
-        best = np.full(len(q), np.inf)
-        g2 = np.zeros_like(x)
-        for a, b in _hollow_segments(ri, ro, h, t):
-            ab = b - a
-            s = np.clip((x - a) @ ab / (ab @ ab), 0.0, 1.0)
-            e = x - (a + s[:, None] * ab)
-            d2 = np.sum(e * e, axis=1)
-            # Mid-segment the direction is the exact segment normal: (x - c) / |x - c|
-            # loses digits near the surface, and float32 kernels must agree with it.
-            nrm = np.array([ab[1], -ab[0]]) / np.linalg.norm(ab)
-            nrm = np.where(((x - a) @ nrm)[:, None] >= 0, nrm, -nrm)
-            dist = np.sqrt(d2)
-            ok = dist > _EPS
-            to_end = np.where(ok[:, None], e / np.where(ok, dist, 1.0)[:, None], nrm)
-            g = np.where(((s > 0) & (s < 1))[:, None], nrm, to_end)
-            better = d2 < best
-            best = np.where(better, d2, best)
-            g2 = np.where(better[:, None], g, g2)
-        z = q[:, 2]
-        inside = (rho <= ro) & (np.abs(z) <= h) & ~((rho < ri) & (z > -h + t))
-        sgn = np.where(inside, -1.0, 1.0)
-        return sgn * np.sqrt(best), _lift_radial(g2 * sgn[:, None], u)
-
-    def _local_aabb(self):
-        r, h = self.outer_radius, self.half_height
-        return np.array([-r, -r, -h]), np.array([r, r, h])
-
-    def mesh(self, resolution: int = 32, **kwargs) -> trimesh.Trimesh:
-        seg = _hollow_segments(self.inner_radius, self.outer_radius, self.half_height,
-                               self.bottom_thickness)
-        prof = np.concatenate([seg[:, 0], seg[-1:, 1]])
-        return _revolve(prof, resolution, self.transform)
-
-
-def _revolve(profile: np.ndarray, sections: int, tf: Transform) -> trimesh.Trimesh:
-    """Revolve a (rho, z) polyline (K, 2) that starts and ends on the axis about local z."""
-    m = trimesh.creation.revolve(np.asarray(profile, float), sections=max(int(sections), 3))
-    if m.volume < 0:
-        m.invert()
-    m.apply_transform(tf.matrix)
-    return m
-
-
-# --------------------------------------------------------------------------------------
-# Voxel-grid SDF
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class GridSDF(Shape):
-    """Signed distances sampled on a regular grid, trilinearly interpolated.
-
-    Node ``(i, j, k)`` sits at local ``origin + voxel_size * (i, j, k)``. Outside the grid
-    box the value is the distance to the box plus the value at the clamped point.
-
-    Attributes:
-        values: (nx, ny, nz) signed distances, m, each n >= 2 (stored read-only float64).
-        origin: local position of node (0, 0, 0), m.
-        voxel_size: node spacing, m.
-    """
-
-    values: np.ndarray
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    voxel_size: float = 0.01
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        v = np.array(self.values, dtype=np.float64)
-        _require(v.ndim == 3 and min(v.shape) >= 2, "values must be (nx, ny, nz), each >= 2")
-        _require(bool(np.all(np.isfinite(v))), "values must be finite")
-        v.setflags(write=False)
-        object.__setattr__(self, "values", v)
-        object.__setattr__(self, "origin", _vec3(self.origin, "origin"))
-        object.__setattr__(self, "voxel_size", _positive(self.voxel_size, "voxel_size"))
-
-    @property
-    def dims(self) -> tuple[int, int, int]:
-        return tuple(int(n) for n in self.values.shape)
-
-    @staticmethod
-    def from_mesh(
-        mesh: trimesh.Trimesh,
-        voxel_size: float,
-        padding: float | None = None,
-        transform: Transform = _IDENTITY,
-        chunk_pairs: int = 1_000_000,
-    ) -> "GridSDF":
-        """Sample the signed distance of a watertight mesh (vertices in local m).
-
-        Distance is exact point-triangle distance; the sign is the parity of crossings
-        of a +z ray per grid column (orientation-independent).
-
-        Args:
-            mesh: watertight triangle mesh.
-            voxel_size: node spacing, m.
-            padding: margin around the mesh bounds, m (default 2 voxels).
-            transform: local -> world pose of the result.
-            chunk_pairs: points x faces per numpy batch (memory ~ 100 B per pair).
-        """
-        h = _positive(voxel_size, "voxel_size")
-        if not mesh.is_watertight:
-            raise ValueError(
-                f"GridSDF.from_mesh needs a watertight mesh; this one ({len(mesh.faces)} faces)"
-                " has open or non-manifold edges (try trimesh repair.fill_holes)"
-            )
-        pad = 2 * h if padding is None else float(padding)
-        _require(pad >= 0, "padding must be >= 0 m")
-        lo = mesh.bounds[0] - pad
-        dims = np.ceil((mesh.bounds[1] + pad - lo) / h).astype(int) + 1
-        dims = np.maximum(dims, 2)
-        axes = [lo[i] + h * np.arange(dims[i]) for i in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        md = _MeshDistance(mesh)
-        p_all = pts - md.centre
-        d = np.empty(len(pts))
-        step = max(1, int(chunk_pairs) // max(md.num_faces, 1))
-        for s0 in range(0, len(p_all), step):
-            d[s0 : s0 + step] = md.unsigned(p_all[s0 : s0 + step])
-        inside = _grid_inside_by_rays(md, axes, h).reshape(-1)
-        return GridSDF(np.where(inside, -d, d).reshape(dims), tuple(lo), h, transform)
-
-    @staticmethod
-    def from_shape(shape: Shape, voxel_size: float, padding: float | None = None) -> "GridSDF":
-        """Bake a bounded shape's world-frame SDF into a grid (identity transform)."""
-        box = shape.aabb()
-        _require(box is not None, "from_shape needs a bounded shape")
-        h = _positive(voxel_size, "voxel_size")
-        pad = 2 * h if padding is None else float(padding)
-        lo = box[0] - pad
-        dims = np.maximum(np.ceil((box[1] + pad - lo) / h).astype(int) + 1, 2)
-        axes = [lo[i] + h * np.arange(dims[i]) for i in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        return GridSDF(shape.sdf(pts).reshape(dims), tuple(lo), h)
-
-    def _local_sdf_grad(self, q):
-        v = self.values
-        n = np.asarray(v.shape)
-        h = self.voxel_size
-        u = (q - np.asarray(self.origin)) / h
-        uc = np.clip(u, 0.0, n - 1)
-        i0 = np.minimum(np.floor(uc).astype(int), n - 2)
-        f = uc - i0
-        ix, iy, iz = i0.T
-        fx, fy, fz = f.T
-        c = {(a, b, e): v[ix + a, iy + b, iz + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
-        c00 = c[0, 0, 0] * (1 - fx) + c[1, 0, 0] * fx
-        c01 = c[0, 0, 1] * (1 - fx) + c[1, 0, 1] * fx
-        c10 = c[0, 1, 0] * (1 - fx) + c[1, 1, 0] * fx
-        c11 = c[0, 1, 1] * (1 - fx) + c[1, 1, 1] * fx
-        c0 = c00 * (1 - fy) + c10 * fy
-        c1 = c01 * (1 - fy) + c11 * fy
-        val = c0 * (1 - fz) + c1 * fz
-        e00 = c[1, 0, 0] - c[0, 0, 0]
-        e01 = c[1, 0, 1] - c[0, 0, 1]
-        e10 = c[1, 1, 0] - c[0, 1, 0]
-        e11 = c[1, 1, 1] - c[0, 1, 1]
-        gx = (e00 * (1 - fy) + e10 * fy) * (1 - fz) + (e01 * (1 - fy) + e11 * fy) * fz
-        gy = (c10 - c00) * (1 - fz) + (c11 - c01) * fz
-        gz = c1 - c0
-        g = np.stack([gx, gy, gz], 1) / h
-        inside_axis = (u >= 0) & (u <= n - 1)
-        e = (u - uc) * h
-        de = np.linalg.norm(e, axis=1)
-        g = g * inside_axis + e / np.where(de > 0, de, 1.0)[:, None]
-        gn = np.linalg.norm(g, axis=1)
-        ok = gn > _EPS
-        g = np.where(ok[:, None], g / np.where(ok, gn, 1.0)[:, None], [0.0, 0.0, 1.0])
-        return val + de, g
-
-    def _local_aabb(self):
-        o = np.asarray(self.origin)
-        return o, o + self.voxel_size * (np.asarray(self.values.shape) - 1)
-
-    def mesh(self, resolution: int | None = None, *, voxel_size: float | None = None,
-             project: bool = True, **kwargs) -> trimesh.Trimesh:
-        """Marching tetrahedra on the grid's own nodes unless resolution/voxel_size is given."""
-        if resolution is not None or voxel_size is not None:
-            return self._marching_mesh(resolution or 48, voxel_size=voxel_size,
-                                       project=project, **kwargs)
-        verts, faces = marching_tetrahedra(self.values, np.asarray(self.origin), self.voxel_size)
-        verts = self.transform.apply(verts) if len(verts) else verts
-        if project and len(verts):
-            for _ in range(4):
-                d, g = self.sdf_and_grad(verts)
-                verts = verts - np.clip(d, -self.voxel_size, self.voxel_size)[:, None] * g
-        return trimesh.Trimesh(verts, faces, process=False)
-
-
-class _MeshDistance:
-    """Per-mesh tables for batched exact point-triangle distances.
-
-    The closest point of a mesh is either inside a face (where the point's projection falls
-    inside the triangle) or on an edge, so the distance is the minimum of face-plane
-    distances (masked by the inside test) and unique-edge distances. Every pairwise term
-    is affine or quadratic in the point, hence one matrix product per chunk; constants are
-    folded in as a fourth coordinate, which BLAS also runs faster than 3-wide products.
-    """
-
-    def __init__(self, mesh: trimesh.Trimesh):
-        # Centring shrinks coordinates so the expanded |p - a|^2 loses no precision.
-        self.centre = np.asarray(mesh.bounds, float).mean(axis=0)
-        v = np.asarray(mesh.vertices, float) - self.centre
-        f = np.asarray(mesh.faces, int)
-        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n, axis=1)
-        good = nn > 1e-20
-        nu = n / np.where(good, nn, 1.0)[:, None]
-        cols = [np.c_[nu, -np.sum(nu * a, axis=1)]]  # signed plane distance
-        # Edge functions (n x (q - p)) . (x - p) >= 0 on all three edges <=> inside;
-        # degenerate faces get an always-negative function.
-        for e0, e1 in ((a, b), (b, c), (c, a)):
-            d = np.cross(n, e1 - e0)
-            cols.append(np.c_[d, np.where(good, -np.sum(d * e0, axis=1), -1.0)])
-        self.face_w = np.concatenate([m.T for m in cols], axis=1)  # (4, 4F)
-        self.num_faces = len(f)
-        edges = np.asarray(mesh.edges_unique, int)
-        ea, eb = v[edges[:, 0]], v[edges[:, 1]]
-        eab = eb - ea
-        self.eab2 = np.maximum(np.sum(eab * eab, axis=1), 1e-30)
-        self.inv_eab2 = 1.0 / self.eab2
-        # Columns: (p - a) . ab and |a|^2 - 2 p . a (add |p|^2 per point).
-        self.edge_w = np.concatenate([np.c_[eab, -np.sum(ea * eab, axis=1)].T,
-                                      np.c_[-2.0 * ea, np.sum(ea * ea, axis=1)].T], axis=1)
-        self.num_edges = len(edges)
-        self.v, self.f, self.a, self.b, self.c = v, f, a, b, c
-
-    def unsigned(self, p: np.ndarray) -> np.ndarray:
-        """Distance (n,) m from centred points p (n, 3) to the surface."""
-        p4 = np.c_[p, np.ones(len(p))]
-        p2 = np.sum(p * p, axis=1)
-        ne = self.num_edges
-        ew = p4 @ self.edge_w
-        pa_ab, pa2 = ew[:, :ne], ew[:, ne:]
-        pa2 += p2[:, None]
-        t = np.clip(pa_ab * self.inv_eab2, 0.0, 1.0)
-        pa_ab *= 2.0
-        pa_ab -= t * self.eab2
-        pa2 -= t * pa_ab
-        d2 = pa2.min(axis=1)
-        nf = self.num_faces
-        fw = p4 @ self.face_w
-        inside = (fw[:, nf : 2 * nf] >= 0) & (fw[:, 2 * nf : 3 * nf] >= 0) & (fw[:, 3 * nf :] >= 0)
-        plane2 = np.where(inside, np.square(fw[:, :nf]), np.inf).min(axis=1)
-        return np.sqrt(np.maximum(np.minimum(d2, plane2), 0.0))
-
-    def winding(self, p: np.ndarray) -> np.ndarray:
-        """Generalised winding number (n,) at centred points p (n, 3) (solid angles / 4 pi)."""
-        a, b, c = self.a - p[:, None], self.b - p[:, None], self.c - p[:, None]
-        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-        num = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("nfi,nfi->nf", a, b) * lc
-               + np.einsum("nfi,nfi->nf", a, c) * lb + np.einsum("nfi,nfi->nf", b, c) * la)
-        return np.arctan2(num, den).sum(axis=1) / (2.0 * np.pi)
-
-
-def mesh_signed_distance(mesh: trimesh.Trimesh, points, chunk_pairs: int = 1_000_000):
-    """Signed distance (N,), m, from points (N, 3) to a closed mesh; negative inside.
-
-    Exact point-triangle distance; the sign is the generalised winding number
-    (|w| > 0.5 inside), so inward-facing meshes work too. ``chunk_pairs`` bounds the
-    points x faces evaluated per batch (memory ~ 100 B per pair).
-    """
-    md = _MeshDistance(mesh)
-    p_all = _points(points) - md.centre
-    out = np.empty(len(p_all))
-    step = max(1, int(chunk_pairs) // max(md.num_faces, 1))
-    for s0 in range(0, len(p_all), step):
-        p = p_all[s0 : s0 + step]
-        d = md.unsigned(p)
-        out[s0 : s0 + step] = np.where(np.abs(md.winding(p)) > 0.5, -d, d)
-    return out
-
-
-def _grid_inside_by_rays(md: _MeshDistance, axes, h: float) -> np.ndarray:
-    """Inside mask (nx, ny, nz) of grid nodes by parity of +z ray crossings per column.
-
-    Rays are shifted by ~1e-4 voxel (incommensurate in x and y) so they miss mesh edges
-    and vertices that lie exactly on grid lines; only nodes within that shift of a wall
-    can get the wrong sign, an error of < 1e-3 voxel in the distance.
-    """
-    xs, ys, zs = (ax - c for ax, c in zip(axes, md.centre))
-    cx, cy = np.meshgrid(xs + 1.2345e-4 * h, ys + 0.8765e-4 * h, indexing="ij")
-    cx, cy = cx.reshape(-1), cy.reshape(-1)
-    a, b, c = md.a, md.b, md.c
-    nrm = np.cross(b - a, c - a)
-    hit_faces = np.nonzero(np.abs(nrm[:, 2]) > 1e-20)[0]  # vertical faces never cross
-    delta = np.zeros((len(cx), len(zs) + 1), np.int32)
-    step = max(1, 1_000_000 // max(len(hit_faces), 1))
-    fa, fb, fc, fn = a[hit_faces], b[hit_faces], c[hit_faces], nrm[hit_faces]
-
-    def edge(p0, p1, x, y):  # 2-D cross product sign of (p1 - p0) x (q - p0)
-        return (p1[:, 0] - p0[:, 0]) * (y - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (x - p0[:, 0])
-
-    for s0 in range(0, len(cx), step):
-        x = cx[s0 : s0 + step, None]
-        y = cy[s0 : s0 + step, None]
-        w0, w1, w2 = edge(fa, fb, x, y), edge(fb, fc, x, y), edge(fc, fa, x, y)
-        hit = ((w0 >= 0) & (w1 >= 0) & (w2 >= 0)) | ((w0 <= 0) & (w1 <= 0) & (w2 <= 0))
-        col, face = np.nonzero(hit)
-        px, py = x[col, 0], y[col, 0]
-        z_hit = fa[face, 2] - (fn[face, 0] * (px - fa[face, 0])
-                               + fn[face, 1] * (py - fa[face, 1])) / fn[face, 2]
-        # Nodes below a crossing gain one: +1 at column start, -1 from the first node above.
-        np.add.at(delta, (col + s0, np.zeros_like(col)), 1)
-        np.add.at(delta, (col + s0, np.searchsorted(zs, z_hit, side="left")), -1)
-    crossings = np.cumsum(delta[:, :-1], axis=1)
-    return (crossings % 2 == 1).reshape(len(xs), len(ys), len(zs))
-
-
-# --------------------------------------------------------------------------------------
-# CSG
-
-
-class _CSG(Shape):
-    def _child_results(self, q):
-        return [ch.sdf_and_grad(q) for ch in self.children]
-
-    def transformed(self, pose: "Transform") -> "Shape":
-        return type(self)(*self.children, transform=pose.compose(self.transform))
-
-
-@dataclasses.dataclass(frozen=True, init=False)
-class Union(_CSG):
-    """Union of ``children`` (sdf = min); ``transform`` moves them all."""
-
-    children: tuple[Shape, ...]
-    transform: Transform = _IDENTITY
-
-    def __init__(self, *shapes: Shape, transform: Transform = _IDENTITY):
-        _init_nary(self, "Union", shapes, transform)
-
-    def _local_sdf_grad(self, q):
-        return _select(self._child_results(q), np.argmin)
-
-    def _local_aabb(self):
-        boxes = [c.aabb() for c in self.children]
-        if any(b is None for b in boxes):
-            return None
-        return np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)
-
-
-@dataclasses.dataclass(frozen=True, init=False)
-class Intersection(_CSG):
-    """Intersection of ``children`` (sdf = max); ``transform`` moves them all."""
-
-    children: tuple[Shape, ...]
-    transform: Transform = _IDENTITY
-
-    def __init__(self, *shapes: Shape, transform: Transform = _IDENTITY):
-        _init_nary(self, "Intersection", shapes, transform)
-
-    def _local_sdf_grad(self, q):
-        return _select(self._child_results(q), np.argmax)
-
-    def _local_aabb(self):
-        boxes = [b for b in (c.aabb() for c in self.children) if b is not None]
-        if not boxes:
-            return None
-        lo = np.max([b[0] for b in boxes], 0)
-        return lo, np.maximum(np.min([b[1] for b in boxes], 0), lo)
-
-
-@dataclasses.dataclass(frozen=True)
-class Subtraction(_CSG):
-    """``a`` minus ``b`` (sdf = max(a, -b)); ``transform`` moves both."""
-
-    a: Shape
-    b: Shape
-    transform: Transform = _IDENTITY
-
-    def __post_init__(self):
-        _require(isinstance(self.a, Shape) and isinstance(self.b, Shape),
-                 "Subtraction operands must be Shapes")
-        _require(isinstance(self.transform, Transform), "transform must be a Transform")
-
-    @property
-    def children(self) -> tuple[Shape, Shape]:
-        return (self.a, self.b)
-
-    def _local_sdf_grad(self, q):
-        (da, ga), (db, gb) = self._child_results(q)
-        take_b = -db > da
-        return np.where(take_b, -db, da), np.where(take_b[:, None], -gb, ga)
-
-    def _local_aabb(self):
-        return self.a.aabb()
-
-
-def _init_nary(obj, name: str, shapes, transform) -> None:
-    _require(len(shapes) >= 1, f"{name} needs at least one shape")
-    _require(all(isinstance(s, Shape) for s in shapes), f"{name} operands must be Shapes")
-    _require(isinstance(transform, Transform), "transform must be a Transform")
-    object.__setattr__(obj, "children", tuple(shapes))
-    object.__setattr__(obj, "transform", transform)
-
-
-def _select(results, pick) -> tuple[np.ndarray, np.ndarray]:
-    d = np.stack([r[0] for r in results])  # (K, N)
-    g = np.stack([r[1] for r in results])  # (K, N, 3)
-    k = pick(d, axis=0)  # first extreme wins ties, as in the kernel
-    cols = np.arange(d.shape[1])
-    return d[k, cols], g[k, cols]
-
-
-def union(*shapes: Shape, transform: Transform = _IDENTITY) -> Union:
-    return Union(*shapes, transform=transform)
-
-
-def intersection(*shapes: Shape, transform: Transform = _IDENTITY) -> Intersection:
-    return Intersection(*shapes, transform=transform)
-
-
-def subtract(a: Shape, b: Shape, transform: Transform = _IDENTITY) -> Subtraction:
-    return Subtraction(a, b, transform)
-
-
-# --------------------------------------------------------------------------------------
-# Marching tetrahedra
-
-# Kuhn split of the unit cube along its 0-7 diagonal; identical in every cube, so face
-# diagonals agree between neighbours and the output mesh is closed.
-_CUBE = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-_TETS = np.array([[0, 4, 6, 7], [0, 4, 5, 7], [0, 2, 6, 7], [0, 2, 3, 7], [0, 1, 5, 7],
-                  [0, 1, 3, 7]])
-
-
-def _tet_cases() -> list[list[tuple[tuple[int, int], ...]]]:
-    """For each inside-bitmask of a tet, triangles as triples of (inside, outside) edges."""
-    cases = []
-    for mask in range(16):
-        ins = [i for i in range(4) if mask >> i & 1]
-        out = [i for i in range(4) if not mask >> i & 1]
-        if len(ins) in (0, 4):
-            cases.append([])
-        elif len(ins) == 1:
-            cases.append([tuple((ins[0], o) for o in out)])
-        elif len(ins) == 3:
-            cases.append([tuple((i, out[0]) for i in ins)])
-        else:
-            (i0, i1), (o0, o1) = ins, out
-            quad = [(i0, o0), (i0, o1), (i1, o1), (i1, o0)]
-            cases.append([(quad[0], quad[1], quad[2]), (quad[0], quad[2], quad[3])])
-    return cases
-
-
-_CASES = _tet_cases()
-
-
-def marching_tetrahedra(values: np.ndarray, origin, h: float):
-    """Zero level set of a sampled field as a closed triangle mesh, outward oriented.
-
-    Args:
-        values: (nx, ny, nz) samples (negative inside) at ``origin + h * (i, j, k)``.
-        origin: (3,) position of sample (0, 0, 0), m.
-        h: sample spacing, m.
-
-    Returns:
-        vertices (V, 3) m and faces (F, 3) int64 (outward normals, counter-clockwise).
-    """
-    vals = np.asarray(values, dtype=np.float64)
-    # Exact zeros would put vertices on nodes and make degenerate, non-manifold corners.
-    vals = np.where(vals == 0.0, 1e-9 * h, vals)
-    nx, ny, nz = vals.shape
-    flat = vals.reshape(-1)
-    base = np.stack(np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1),
-                                indexing="ij"), -1).reshape(-1, 3)
-    corner_ids = []
-    for off in _CUBE:
-        c = base + off
-        corner_ids.append((c[:, 0] * ny + c[:, 1]) * nz + c[:, 2])
-    corner_ids = np.stack(corner_ids, 1)  # (cubes, 8)
-    tet_ids = corner_ids[:, _TETS].reshape(-1, 4)  # (tets, 4) global node ids
-    s = flat[tet_ids]
-    mask = ((s < 0) * (1 << np.arange(4))).sum(axis=1)
-    edge_keys, tri_tets = [], []
-    for case, tris in enumerate(_CASES):
-        if not tris:
-            continue
-        sel = np.nonzero(mask == case)[0]
-        if not len(sel):
-            continue
-        for tri in tris:
-            keys = []
-            for i, o in tri:
-                keys.append(np.stack([tet_ids[sel, i], tet_ids[sel, o]], 1))
-            edge_keys.append(np.stack(keys, 1))  # (k, 3, 2)
-            tri_tets.append(sel)
-    if not edge_keys:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    ek = np.concatenate(edge_keys)  # (F, 3, 2): (inside node, outside node)
-    tets = np.concatenate(tri_tets)
-    lo_id, hi_id = ek.min(axis=2), ek.max(axis=2)
-    key = lo_id.astype(np.int64) * flat.size + hi_id
-    uniq, inv = np.unique(key.reshape(-1), return_inverse=True)
-    e0, e1 = uniq // flat.size, uniq % flat.size
-    s0, s1 = flat[e0], flat[e1]
-    w = s0 / (s0 - s1)
-
-    def node_pos(ids):
-        i = ids // (ny * nz)
-        j = (ids // nz) % ny
-        k = ids % nz
-        return np.asarray(origin, float) + h * np.stack([i, j, k], 1)
-
-    verts = node_pos(e0) + w[:, None] * (node_pos(e1) - node_pos(e0))
-    faces = inv.reshape(-1, 3).astype(np.int64)
-    # Orient by the triangle through the edge midpoints: it has the same orientation as
-    # the interpolated one (each vertex only slides along its edge) but is never
-    # degenerate, unlike slivers where a sample is ~0. Outward = along the field's ascent.
-    mid = 0.5 * (node_pos(e0) + node_pos(e1))[faces]
-    normal = np.cross(mid[:, 1] - mid[:, 0], mid[:, 2] - mid[:, 0])
-    tet_pos = node_pos(tet_ids[tets].reshape(-1)).reshape(-1, 4, 3)
-    tet_in = (s[tets] < 0)[:, :, None]
-    n_in = np.maximum(tet_in.sum(1), 1)
-    n_out = np.maximum((~tet_in).sum(1), 1)
-    ascent = (tet_pos * ~tet_in).sum(1) / n_out - (tet_pos * tet_in).sum(1) / n_in
-    flip = np.sum(normal * ascent, axis=1) < 0
-    faces[flip] = faces[flip][:, ::-1]
-    return verts, faces
-
-
 # --------------------------------------------------------------------------------------
 # Colliders and packing
 
@@ -1163,15 +146,15 @@ class Collider:
     name: str = ""
 
     def __post_init__(self):
-        _require(isinstance(self.shape, Shape), "shape must be a Shape")
+        require(isinstance(self.shape, Shape), "shape must be a Shape")
         mu = float(self.friction)
-        _require(math.isfinite(mu) and mu >= 0, "friction must be a finite float >= 0")
+        require(math.isfinite(mu) and mu >= 0, "friction must be a finite float >= 0")
         object.__setattr__(self, "friction", mu)
         if self.static_friction is not None:
             ms = float(self.static_friction)
-            _require(math.isfinite(ms) and ms >= mu, "static_friction must be >= friction")
+            require(math.isfinite(ms) and ms >= mu, "static_friction must be >= friction")
             object.__setattr__(self, "static_friction", ms)
-        _require(isinstance(self.name, str), "name must be a str")
+        require(isinstance(self.name, str), "name must be a str")
 
     @property
     def mu_kinetic(self) -> float:
@@ -1264,16 +247,16 @@ class ColliderSet:
     @staticmethod
     def from_colliders(colliders: Sequence[Collider]) -> "ColliderSet":
         colliders = tuple(colliders)
-        _require(all(isinstance(c, Collider) for c in colliders), "expected Collider objects")
+        require(all(isinstance(c, Collider) for c in colliders), "expected Collider objects")
         ops_all, prim_i, prim_f, grids = [], [], [], []
         coll_i = np.zeros((max(len(colliders), 1), 2), np.int32)
         coll_f = np.zeros((max(len(colliders), 1), COLL_F_WIDTH), np.float32)
         grid_len = 0
         for ci, col in enumerate(colliders):
             prims, ops = [], []
-            _flatten(col.shape, _IDENTITY, prims, ops)
+            _flatten(col.shape, IDENTITY, prims, ops)
             depth = _stack_depth(ops)
-            _require(depth <= MAX_STACK,
+            require(depth <= MAX_STACK,
                      f"collider {ci} ({col.name!r}) needs a CSG stack of {depth} > {MAX_STACK};"
                      " use n-ary Union/Intersection or a flatter tree")
             base = len(prim_i)
@@ -1302,7 +285,7 @@ class ColliderSet:
 
     def sdf_and_grad(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Numpy reference of :func:`query`: min distance (N,), gradient (N, 3), index (N,)."""
-        p = _points(points)
+        p = as_points(points)
         d = np.full(len(p), _BIG)
         g = np.tile([0.0, 0.0, 1.0], (len(p), 1))
         idx = np.full(len(p), -1, np.int32)
@@ -1350,7 +333,7 @@ class ColliderArrays:
         for name in ("ops", "prim_i", "prim_f", "grid", "coll_i", "coll_f"):
             host = getattr(colliders, name)
             nd = getattr(self, name)
-            _require(tuple(nd.shape) == host.shape,
+            require(tuple(nd.shape) == host.shape,
                      f"update: {name} shape {host.shape} != uploaded {tuple(nd.shape)}")
             nd.from_numpy(host)
 
@@ -1674,7 +657,7 @@ def query(colliders: ColliderArrays, points) -> tuple[np.ndarray, np.ndarray, np
         float32 unit outward gradient; collider_index (N,) int32 (-1 with no colliders).
     """
     runtime.check_generation(colliders.generation, "ColliderArrays")
-    p = np.ascontiguousarray(_points(points), dtype=np.float32)
+    p = np.ascontiguousarray(as_points(points), dtype=np.float32)
     n = len(p)
     d = np.zeros(n, np.float32)
     g = np.zeros((n, 3), np.float32)
@@ -1689,8 +672,8 @@ def query(colliders: ColliderArrays, points) -> tuple[np.ndarray, np.ndarray, np
 def query_collider(colliders: ColliderArrays, index: int, points) -> tuple[np.ndarray, np.ndarray]:
     """One collider's Taichi sdf (N,) and gradient (N, 3) at world points (N, 3) m."""
     runtime.check_generation(colliders.generation, "ColliderArrays")
-    _require(0 <= index < colliders.num_colliders, f"collider index {index} out of range")
-    p = np.ascontiguousarray(_points(points), dtype=np.float32)
+    require(0 <= index < colliders.num_colliders, f"collider index {index} out of range")
+    p = np.ascontiguousarray(as_points(points), dtype=np.float32)
     out = np.zeros((len(p), 4), np.float32)
     if len(p):
         a = colliders

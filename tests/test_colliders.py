@@ -373,3 +373,13 @@ def test_empty_set_and_update(ti_cpu, rng):
     np.testing.assert_allclose(C.query(arr, p)[0], moved.sdf_and_grad(p)[0], atol=TOL)
     with pytest.raises(ValueError, match="shape"):
         arr.update(C.ColliderSet.from_colliders([col, col]))
+
+
+def test_colliders_reexports_the_geometry_shapes():
+    # Scenes and the solver's tests build colliders from colliders.Plane etc.: the names
+    # must stay the very classes of taichi_garment.geometry, not copies.
+    from taichi_garment import geometry
+
+    for name in geometry.__all__:
+        if name not in ("DIRECTION_EPS", "IDENTITY"):
+            assert getattr(C, name) is getattr(geometry, name), name
