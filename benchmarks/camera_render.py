@@ -18,6 +18,8 @@ import time
 import numpy as np
 
 from taichi_garment import camera as C
+from taichi_garment import pointcloud as PC
+from taichi_garment import viz
 from taichi_garment.runtime import ensure_init
 
 
@@ -78,7 +80,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     res = C.render_depth(cam, verts, tris, labels)
-    C.observe_point_cloud(res, n=args.points, seed=args.seed)
+    PC.observe_point_cloud(res, n=args.points, seed=args.seed)
     warmup = time.perf_counter() - t0
 
     render, cloud, fps = [], [], []
@@ -88,7 +90,7 @@ def main() -> None:
         t1 = time.perf_counter()
         points, _ = res.point_cloud(C.LabelFilter.GARMENTS)
         t2 = time.perf_counter()
-        obs = C.observe_point_cloud(res, n=args.points, seed=args.seed)
+        obs = PC.observe_point_cloud(res, n=args.points, seed=args.seed)
         t3 = time.perf_counter()
         render.append(t1 - t0)
         cloud.append(t2 - t1)
@@ -99,7 +101,7 @@ def main() -> None:
     fps_100k = []
     for _ in range(max(3, args.frames // 4)):
         t0 = time.perf_counter()
-        C.farthest_point_sample(cloud_100k, args.points, seed=args.seed)
+        PC.farthest_point_sample(cloud_100k, args.points, seed=args.seed)
         fps_100k.append(time.perf_counter() - t0)
 
     out = {
@@ -120,7 +122,7 @@ def main() -> None:
         "covered_fraction": float(res.valid.mean()),
     }
     if args.png:
-        C.save_png(args.png, C.shade(res))
+        viz.save_png(args.png, viz.shade(res))
     if args.json:
         print(json.dumps(out))
         return

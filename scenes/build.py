@@ -18,12 +18,6 @@ import numpy as np
 from taichi_garment.atomic import atomic_write, atomic_write_text
 
 
-def _palette(k: int) -> np.ndarray:
-    from matplotlib import colormaps
-
-    return np.asarray(colormaps["tab10"].colors)[np.arange(k) % 10]
-
-
 def write_stage(path: Path, pile, frames, times, camera, colors=None) -> None:
     """USD stage: fixture meshes, every garment time-sampled at ``times`` s from
     ``frames`` (each (N,3) m, all particles), and the scene camera."""
@@ -61,7 +55,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     import matplotlib.pyplot as plt
 
     from scenes.observe import observe, render_scene
-    from taichi_garment.camera import save_png, shade
+    from taichi_garment.viz import garment_colors, save_png, shade
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = pile.config
@@ -70,7 +64,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     x = pile.positions()
     render = render_scene(camera, pile.fixture, model, x)
     cloud = observe(render, seed=pile.seed)
-    colors = _palette(pile.num_garments)
+    colors = garment_colors(pile.num_garments)
 
     # USD: fixture, garments with their motion, camera.
     usd_path = out / ("scene.usda" if usda else "scene.usd")

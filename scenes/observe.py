@@ -4,14 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from taichi_garment.camera import (
-    FIXTURE_LABEL,
-    DepthNoise,
-    PointCloud,
-    RenderResult,
-    observe_point_cloud,
-    render_depth,
-)
+from taichi_garment.camera import FIXTURE_LABEL, DepthNoise, RenderResult, render_depth
+from taichi_garment.pointcloud import PointCloud, observe_point_cloud
 
 NUM_POINTS = 4096
 

@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     from scenes.env import GarmentPileEnv
     from scenes.observe import render_scene
     from scenes.pile import PileError
-    from taichi_garment.camera import save_png, shade
+    from taichi_garment.viz import save_png, shade
 
     tg.init(args.arch)
     env = GarmentPileEnv(args.scene, seed=args.seed, garments=num, resolution=args.resolution)

@@ -7,6 +7,8 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from taichi_garment import camera as C
+from taichi_garment import pointcloud as PC
+from taichi_garment import viz
 
 
 def grid_plane(half: float, n: int, z: float = 0.0):
@@ -257,7 +259,7 @@ def brute_force_fps(points: np.ndarray, n: int, start: int) -> np.ndarray:
 @pytest.mark.parametrize("m,n,start", [(300, 64, 0), (1000, 200, 17), (50, 50, 3), (5000, 300, 9)])
 def test_fps_matches_brute_force(ti_cpu, rng, m, n, start):
     pts = rng.normal(size=(m, 3)) * [1.0, 0.5, 0.1]
-    got = C.farthest_point_sample(pts, n, start=start)
+    got = PC.farthest_point_sample(pts, n, start=start)
     want = brute_force_fps(pts, n, start)
     assert got.dtype == np.int64
     np.testing.assert_array_equal(got, want)
@@ -270,22 +272,22 @@ def test_fps_exact_ties_on_grid(ti_cpu):
     x, y = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)[::-1].copy()
     for start in (0, 777):
-        got = C.farthest_point_sample(pts, 150, start=start)
+        got = PC.farthest_point_sample(pts, 150, start=start)
         np.testing.assert_array_equal(got, brute_force_fps(pts, 150, start))
 
 
 def test_fps_seed_duplicates_and_errors(ti_cpu, rng):
     pts = np.repeat(rng.normal(size=(10, 3)), 5, axis=0)  # 50 points, 10 distinct
-    idx = C.farthest_point_sample(pts, 50, start=0)
+    idx = PC.farthest_point_sample(pts, 50, start=0)
     assert len(set(idx.tolist())) == 50
     assert len({tuple(p) for p in pts[idx[:10]]}) == 10  # distinct locations come first
-    a = C.farthest_point_sample(pts, 20, seed=3)
-    b = C.farthest_point_sample(pts, 20, seed=3)
+    a = PC.farthest_point_sample(pts, 20, seed=3)
+    b = PC.farthest_point_sample(pts, 20, seed=3)
     np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="n must be"):
-        C.farthest_point_sample(pts, 51)
+        PC.farthest_point_sample(pts, 51)
     with pytest.raises(ValueError, match="shape"):
-        C.farthest_point_sample(pts[:, :2], 5)
+        PC.farthest_point_sample(pts[:, :2], 5)
 
 
 # -- observations ------------------------------------------------------------------------
@@ -306,14 +308,14 @@ def test_observe_point_cloud_and_padding(ti_cpu):
         [(*floor, C.FIXTURE_LABEL), (small[0] + [0.8, 0, 0], small[1], 1), (*big, 0)]
     )
     res = C.render_depth(cam, verts, tris, labels)
-    pc = C.observe_point_cloud(res, n=256, seed=0)
+    pc = PC.observe_point_cloud(res, n=256, seed=0)
     assert pc.points.shape == (256, 3) and pc.points.dtype == np.float32
     assert pc.garment_ids.dtype == np.int32 and set(pc.garment_ids.tolist()) <= {0, 1}
     assert not pc.padded and pc.num_visible == (res.labels >= 0).sum()
-    again = C.observe_point_cloud(res, n=256, seed=0)
+    again = PC.observe_point_cloud(res, n=256, seed=0)
     assert again.points.tobytes() == pc.points.tobytes()
 
-    only_small = C.observe_point_cloud(res, n=256, seed=0, label_filter=1)
+    only_small = PC.observe_point_cloud(res, n=256, seed=0, label_filter=1)
     k = only_small.num_visible
     assert 0 < k < 256 and only_small.padded
     assert only_small.points.shape == (256, 3) and np.all(only_small.garment_ids == 1)
@@ -324,9 +326,9 @@ def test_observe_point_cloud_and_padding(ti_cpu):
 def test_observe_empty(ti_cpu):
     cam, floor, _, _ = _scene()
     res = C.render_depth(cam, *floor, C.FIXTURE_LABEL)
-    with pytest.raises(C.NoVisiblePointsError):
-        C.observe_point_cloud(res, n=64)
-    pc = C.observe_point_cloud(res, n=64, allow_empty=True)
+    with pytest.raises(PC.NoVisiblePointsError):
+        PC.observe_point_cloud(res, n=64)
+    pc = PC.observe_point_cloud(res, n=64, allow_empty=True)
     assert pc.empty and pc.points.shape == (0, 3) and not pc.padded
 
 
@@ -336,11 +338,11 @@ def test_shade_and_save_png(ti_cpu, renders_dir):
         [(*floor, C.FIXTURE_LABEL), (small[0] + [0.8, 0, 0], small[1], 1), (*big, 0)]
     )
     res = C.render_depth(cam, verts, tris, labels)
-    img = C.shade(res)
+    img = viz.shade(res)
     assert img.shape == (72, 96, 3) and img.dtype == np.uint8
     assert len(np.unique(img.reshape(-1, 3), axis=0)) >= 3
     path = renders_dir / "camera_shade.png"
-    C.save_png(path, img)
+    viz.save_png(path, img)
     assert path.stat().st_size > 0
     with pytest.raises(ValueError, match="uint8"):
-        C.save_png(path, img.astype(float))
+        viz.save_png(path, img.astype(float))
