@@ -195,16 +195,12 @@ class SettleConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RetrievalConfig:
-    """The fixed retrieval trajectory, the pick-and-place motion and the success rules.
+    """The fixed retrieval trajectory and the pick-and-place motion.
 
     ``waypoints`` are visited after the grasp; a ``None`` coordinate keeps the handle's
-    current value (e.g. lift straight up: ``(None, None, 1.05)``).
-
-    Judge (following the paper's code, scaled to our particle counts): the target touched
-    the floor when more than ``floor_fraction`` of its particles (the original's 50 of
-    ~2,500) are below ``floor_height`` m during the carry; another garment was dragged out
-    when more than ``dragged_fraction`` of its particles left the pile region; the target
-    was retrieved when more than half of its particles end in ``target_region``.
+    current value (e.g. lift straight up: ``(None, None, 1.05)``). A retrieval ends over
+    ``target_region`` (the basket or washer beside the fixture); the rules that judge it
+    are the scene's :class:`JudgeConfig`.
 
     Attributes:
         grasp_radius: m; every particle this close to the grasp point is attached.
@@ -221,19 +217,76 @@ class RetrievalConfig:
     grasp_radius: float = 0.02
     snap_distance: float = 0.05
     speed: float = 0.6
-    floor_height: float = 0.05
-    floor_fraction: float = 0.02
-    dragged_fraction: float = 0.25
     place_lift: float = 0.15
     release_settle_time: float = 1.0
 
     def __post_init__(self):
-        _require(0 < self.dragged_fraction < 1, "dragged_fraction must be in (0, 1)")
         _require(0 < self.place_lift < 1, "place_lift must be in (0, 1) m")
         _require(len(self.waypoints) > 0, "a retrieval needs at least one waypoint")
         _require(0 < self.grasp_radius < 0.2, "grasp_radius must be in (0, 0.2) m")
         _require(0 < self.speed <= 5, "speed must be in (0, 5] m/s")
+        _require(self.release_settle_time >= 0, "release_settle_time must be >= 0 s")
+
+
+@dataclasses.dataclass(frozen=True)
+class JudgeConfig:
+    """The success rules of an action (applied by :mod:`scenes.judge`).
+
+    Amounts of cloth are areas (rest area of a garment's particles, m^2) or area fractions,
+    never particle counts, so a verdict is the same at every garment resolution. The
+    paper's code counts particles: the target touched the floor at >= 50 particles (of
+    ~2,500, i.e. 2 %) below 0.05 m.
+
+    Attributes:
+        floor_height: m; cloth below this height and outside the pile region lies on the
+            floor (not on the fixture's own bottom: a basket's is near z = 0).
+        floor_fraction: the target touched the floor when more than this fraction of its
+            area lies on the floor (the paper's 50 of ~2,500 particles) ...
+        floor_min_area: m^2, ... and more than this area: the floor patch that any garment
+            needs (a 6 cm square by default), so that a small garment at a coarse
+            resolution does not fail on one or two particles.
+        dragged_fraction: another garment was dragged out by an action when its fraction
+            of area outside the pile region grew by more than this during the action
+            (measured against the action's start, so an earlier action's leftovers do not
+            fail later ones).
+        placed_outside_fraction: a pick-and-place fails when more than this fraction of its
+            garment's area ends outside the pile region.
+        target_fraction: a retrieval succeeded when more than this fraction of the target's
+            area ends in the retrieval's target region.
+    """
+
+    floor_height: float = 0.05
+    floor_fraction: float = 0.02
+    floor_min_area: float = 0.004
+    dragged_fraction: float = 0.25
+    placed_outside_fraction: float = 0.25
+    target_fraction: float = 0.5
+
+    def __post_init__(self):
+        _require(0 <= self.floor_height < 1, "floor_height must be in [0, 1) m")
         _require(0 < self.floor_fraction < 1, "floor_fraction must be in (0, 1)")
+        _require(0 <= self.floor_min_area < 1, "floor_min_area must be in [0, 1) m^2")
+        for name in ("dragged_fraction", "placed_outside_fraction", "target_fraction"):
+            _require(0 < getattr(self, name) < 1, f"{name} must be in (0, 1)")
+
+
+@dataclasses.dataclass(frozen=True)
+class SupportConfig:
+    """The ground-truth support relation (:func:`scenes.judge.support_relation`): garment b
+    rests on garment a when more than ``min_area`` m^2 of b's cloth lies on a. A particle
+    of b lies on a when a particle of a is within ``radius`` m of it horizontally and
+    below it by less than ``gap`` m, both measured between cloth surfaces: the garments'
+    contact radii (which keep layers apart and grow with the edge length) are added, so
+    the relation is the same at every garment resolution."""
+
+    radius: float = 0.02
+    gap: float = 0.02
+    min_area: float = 0.003
+
+    def __post_init__(self):
+        _require(0 < self.radius < 0.5, "support radius must be in (0, 0.5) m")
+        _require(0 < self.gap < 0.5, "support gap must be in (0, 0.5) m")
+        _require(self.min_area >= 0, "support min_area must be >= 0 m^2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +306,8 @@ class SceneConfig:
     pile_region: Region
     retrieval: RetrievalConfig
     loading: LoadingConfig | None = None
+    judge: JudgeConfig = JudgeConfig()
+    support: SupportConfig = SupportConfig()
     settle: SettleConfig = SettleConfig()
     solver: SolverConfig = SolverConfig()
     fixture_friction: float = 0.6

@@ -14,32 +14,21 @@ original code does: entangled neighbours come along, which is what makes retriev
 from __future__ import annotations
 
 import dataclasses
-import enum
 import time
 
 import numpy as np
 
 import taichi_garment as tg
 from scenes.config import Approach, SceneConfig, get_scene
+from scenes.judge import ActionKind, Judge, OutcomeReason, particle_areas, support_relation
 from scenes.observe import NUM_POINTS, observe, render_scene
-from scenes.pile import FRAME_DT, Pile, build_pile, outside_fractions
+from scenes.pile import FRAME_DT, Pile, build_pile
 from taichi_garment.camera import Camera, DepthNoise
 from taichi_garment.garments import GarmentCategory
 from taichi_garment.solver import SimulationDiverged, Snapshot
 
-
-class OutcomeReason(enum.Enum):
-    SUCCESS = "success"
-    TARGET_TOUCHED_FLOOR = "target_touched_floor"
-    OTHERS_DRAGGED_OUT = "others_dragged_out"
-    TARGET_NOT_RETRIEVED = "target_not_retrieved"
-    NOTHING_GRASPED = "nothing_grasped"
-    DIVERGED = "diverged"
-
-
-class ActionKind(enum.Enum):
-    RETRIEVE = "retrieve"
-    PICK_PLACE = "pick_place"
+__all__ = ["ActionKind", "EnvSnapshot", "GarmentPileEnv", "Observation", "Outcome",
+           "OutcomeReason"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +66,7 @@ class Outcome:
         grasp_point: (3,) m, the garment particle the action point snapped to.
         approach: the heuristic gripper orientation used.
         held: garment indices with particles in the gripper (the target and neighbours).
-        moved_out: other garments that ended outside the pile region.
+        moved_out: other garments this action dragged out of the pile region.
         sim_time: s simulated; wall_time: s taken.
     """
 
@@ -148,6 +137,7 @@ class GarmentPileEnv:
         self.done = True
         self.retrieved: list[int] = []
         self._gripper = None
+        self._judge: Judge | None = None
         # Set record_every > 0 to keep (time s, positions (N,3)) every k frames of actions.
         self.record_every = 0
         self.frames: list[tuple[float, np.ndarray]] = []
@@ -170,6 +160,7 @@ class GarmentPileEnv:
             self.config, self.seed, num_garments=self.num_garments, resolution=self.resolution
         )
         self._gripper = self.pile.control.add_gripper(speed=self.config.retrieval.speed)
+        self._judge = Judge.for_model(self.config, self.pile.model)
         self.steps = 0
         self.done = False
         self.retrieved = []
@@ -236,146 +227,164 @@ class GarmentPileEnv:
         self._gripper = pile.control.grippers[0]
         self.steps, self.done, self.retrieved = snap.steps, snap.done, list(snap.retrieved)
 
-    def support_relation(self) -> dict[int, set[int]]:
-        """Ground-truth support: garment a -> garments resting on it (some particles of b
-        lie within 3 cm above particles of a, directly over them)."""
-        from scipy.spatial import cKDTree
+    @property
+    def judge(self) -> Judge:
+        """The scene's rules over this pile's particles (:mod:`scenes.judge`)."""
+        self._pile()
+        return self._judge
 
+    def support_relation(self) -> dict[int, set[int]]:
+        """Ground-truth support among the garments left: a -> garments resting on it
+        (:func:`scenes.judge.support_relation`, the scene's ``support`` parameters)."""
+        pile = self._pile()
+        model = pile.model
+        areas = particle_areas(model)
+        radius = model.data.contact_radius
         left = self.garments_left_ids
-        pos = {g: self.garment_positions(g) for g in left}
-        out: dict[int, set[int]] = {g: set() for g in left}
-        for a in left:
-            tree = cKDTree(pos[a][:, :2])
-            for b in left:
-                if a == b:
-                    continue
-                hits = 0
-                for k, nbrs in enumerate(tree.query_ball_point(pos[b][:, :2], 0.02)):
-                    if nbrs:
-                        dz = pos[b][k, 2] - pos[a][nbrs, 2]
-                        hits += int(np.any((dz > 0) & (dz < 0.03)))
-                if hits >= 10:
-                    out[a].add(b)
-        return out
+        return support_relation(
+            {g: self.garment_positions(g) for g in left},
+            {g: areas[model.garment_slice(g)] for g in left},
+            self.config.support,
+            contact_radius={g: float(radius[model.garment_slice(g)].mean()) for g in left},
+        )
 
     # Actions ---------------------------------------------------------------------------
     def retrieve(self, point) -> Outcome:
         """Grasp at the garment particle nearest ``point`` (3,) m, follow the scene's
-        retrieval trajectory, release, and judge. A success removes the garment."""
+        retrieval trajectory, release, and judge. A success removes the garment; a failure
+        ends the episode."""
         return self._act(ActionKind.RETRIEVE, point, None)
 
     def pick_place(self, pick, place) -> Outcome:
-        """Grasp at ``pick``, lift, carry above ``place`` (3,) m, lower, release, settle."""
+        """Grasp at ``pick``, lift, carry above ``place`` (3,) m, lower, release, settle, and
+        judge; a failed adaptation (its garment out of the pile or on the floor, or another
+        garment dragged out) ends the episode."""
         return self._act(ActionKind.PICK_PLACE, pick, np.asarray(place, float).reshape(3))
 
     def _act(self, kind: ActionKind, point, place) -> Outcome:
-        pile = self._pile()
         if self.done:
             raise RuntimeError("the episode is over: call reset()")
         start = time.perf_counter()
-        rc = self.config.retrieval
         point = np.asarray(point, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(point)):
             raise ValueError("action point must be 3 finite coordinates (m)")
-        state, control, solver, model = pile.state, pile.control, pile.solver, pile.model
-        enabled = control.garment_enabled[model.data.particle_garment]
-        x = state.positions().astype(np.float64)
-        candidates = np.flatnonzero(enabled)
-        nearest = candidates[np.argmin(np.linalg.norm(x[candidates] - point, axis=1))]
-        grasp = x[nearest]
         self.steps += 1
-        if np.linalg.norm(grasp - point) > rc.snap_distance:
+        grasp = self._snap(point)
+        if grasp is None:
             if kind is ActionKind.RETRIEVE or self.steps >= self.step_budget:
                 self.done = True
-            return Outcome(
-                False,
-                OutcomeReason.NOTHING_GRASPED,
-                kind,
-                None,
-                None,
-                rc.approach,
-                (),
-                (),
-                0.0,
-                time.perf_counter() - start,
-            )
-        target = int(model.data.particle_garment[nearest])
-        held_particles = control.grasp(self._gripper, state, grasp, rc.grasp_radius)
-        held = tuple(sorted(set(model.data.particle_garment[held_particles].tolist())))
-        if kind is ActionKind.RETRIEVE:
-            waypoints = _resolve_waypoints(grasp, rc.waypoints)
-        else:
-            lift = rc.place_lift
-            waypoints = [grasp + (0, 0, lift), place + (0, 0, lift), place + (0, 0, 0.03)]
-        control.follow(self._gripper, waypoints, rc.speed)
-        sim = 0.0
-        reason = OutcomeReason.SUCCESS
-        target_slice = model.garment_slice(target)
-        floor_limit = rc.floor_fraction * (target_slice.stop - target_slice.start)
+            return self._outcome(kind, OutcomeReason.NOTHING_GRASPED, start)
+        target, held = self._grasp(grasp)
+        outside_before = self.judge.outside_fractions(self._pile().state.positions())
+        motion = _Motion()
         try:
-            while self._gripper.moving:
-                solver.step(state, state, control, FRAME_DT)
-                sim += FRAME_DT
-                self._record(state, sim)
-                if kind is ActionKind.RETRIEVE:
-                    xt = state.positions()[target_slice]
-                    # The floor, not the fixture's own bottom (a basket's is near z = 0).
-                    on_floor = (xt[:, 2] < rc.floor_height) & ~self.config.pile_region.contains(xt)
-                    if on_floor.sum() > floor_limit:
-                        reason = OutcomeReason.TARGET_TOUCHED_FLOOR
-                        break
-            control.release(self._gripper)
-            for _ in range(round(rc.release_settle_time / FRAME_DT)):
-                solver.step(state, state, control, FRAME_DT)
-                sim += FRAME_DT
-                self._record(state, sim)
+            self._follow(kind, grasp, place, target, motion)
         except SimulationDiverged:
-            control.release(self._gripper)
+            self._pile().control.release(self._gripper)
             self.done = True
-            return Outcome(
-                False,
-                OutcomeReason.DIVERGED,
-                kind,
-                target,
-                tuple(grasp),
-                rc.approach,
-                held,
-                (),
-                sim,
-                time.perf_counter() - start,
-            )
-        x = state.positions()
-        outside = outside_fractions(self.config, model, x)
+            return self._outcome(kind, OutcomeReason.DIVERGED, start, target=target,
+                                 grasp=grasp, held=held, sim_time=motion.sim_time)
         others = [g for g in self.garments_left_ids if g != target]
-        moved_out = tuple(g for g in others if outside[g] > rc.dragged_fraction)
-        if reason is OutcomeReason.SUCCESS:
-            if moved_out:
-                reason = OutcomeReason.OTHERS_DRAGGED_OUT
-            elif kind is ActionKind.RETRIEVE:
-                in_target = rc.target_region.contains(x[target_slice]).mean()
-                if in_target <= 0.5:
-                    reason = OutcomeReason.TARGET_NOT_RETRIEVED
-        success = reason is OutcomeReason.SUCCESS
+        verdict = self.judge.verdict(kind, target=target, outside_before=outside_before,
+                                     x_after=self._pile().state.positions(), others=others,
+                                     touched_floor=motion.touched_floor)
+        self._keep_books(kind, target, verdict.success)
+        return self._outcome(kind, verdict.reason, start, target=target, grasp=grasp,
+                             held=held, moved_out=verdict.moved_out,
+                             sim_time=motion.sim_time)
+
+    def _snap(self, point: np.ndarray) -> np.ndarray | None:
+        """The enabled garment particle nearest ``point``, or None beyond the snap distance."""
+        pile = self._pile()
+        enabled = pile.control.garment_enabled[pile.model.data.particle_garment]
+        x = pile.state.positions().astype(np.float64)
+        candidates = np.flatnonzero(enabled)
+        nearest = candidates[np.argmin(np.linalg.norm(x[candidates] - point, axis=1))]
+        if np.linalg.norm(x[nearest] - point) > self.config.retrieval.snap_distance:
+            return None
+        return x[nearest]
+
+    def _grasp(self, grasp: np.ndarray) -> tuple[int, tuple[int, ...]]:
+        """Attach every particle within the grasp radius; the target (the garment of the
+        snapped particle) and every garment held."""
+        pile = self._pile()
+        model, x = pile.model, pile.state.positions().astype(np.float64)
+        nearest = int(np.argmin(np.linalg.norm(x - grasp, axis=1)))
+        target = int(model.data.particle_garment[nearest])
+        held_particles = pile.control.grasp(self._gripper, pile.state, grasp,
+                                            self.config.retrieval.grasp_radius)
+        held = tuple(sorted(set(model.data.particle_garment[held_particles].tolist())))
+        return target, held
+
+    def _waypoints(self, kind: ActionKind, grasp: np.ndarray, place) -> list[np.ndarray]:
+        rc = self.config.retrieval
         if kind is ActionKind.RETRIEVE:
-            if success:
-                control.set_garment_enabled(target, False)
-                self.retrieved.append(target)
-            else:
-                self.done = True
+            return _resolve_waypoints(grasp, rc.waypoints)
+        lift = rc.place_lift
+        return [grasp + (0, 0, lift), place + (0, 0, lift), place + (0, 0, 0.03)]
+
+    def _follow(self, kind: ActionKind, grasp: np.ndarray, place, target: int,
+                motion: _Motion) -> None:
+        """Carry, release and settle, recording in ``motion`` the simulated time and whether
+        the target touched the floor: checked every frame of a retrieval's carry (it ends
+        over the floor beside the fixture, so not after the release) and of a
+        pick-and-place's carry and settle (it must end in the pile). A retrieval that
+        touched the floor stops there."""
+        pile = self._pile()
+        state, control, solver = pile.state, pile.control, pile.solver
+        rc = self.config.retrieval
+        control.follow(self._gripper, self._waypoints(kind, grasp, place), rc.speed)
+
+        def step() -> None:
+            solver.step(state, state, control, FRAME_DT)
+            motion.sim_time += FRAME_DT
+            self._record(state, motion.sim_time)
+
+        while self._gripper.moving:
+            step()
+            if self.judge.touches_floor(state.positions(), target):
+                motion.touched_floor = True
+                if kind is ActionKind.RETRIEVE:
+                    break
+        control.release(self._gripper)
+        for _ in range(round(rc.release_settle_time / FRAME_DT)):
+            step()
+            if kind is ActionKind.PICK_PLACE and not motion.touched_floor:
+                motion.touched_floor = self.judge.touches_floor(state.positions(), target)
+
+    def _keep_books(self, kind: ActionKind, target: int, success: bool) -> None:
+        if kind is ActionKind.RETRIEVE and success:
+            self._pile().control.set_garment_enabled(target, False)
+            self.retrieved.append(target)
+        elif not success:
+            self.done = True  # a failed retrieval or a failed adaptation ends the episode
         if not self.garments_left_ids or self.steps >= self.step_budget:
             self.done = True
+
+    def _outcome(self, kind: ActionKind, reason: OutcomeReason, start: float, *,
+                 target: int | None = None, grasp: np.ndarray | None = None,
+                 held: tuple[int, ...] = (), moved_out: tuple[int, ...] = (),
+                 sim_time: float = 0.0) -> Outcome:
         return Outcome(
-            success,
-            reason,
-            kind,
-            target,
-            tuple(float(c) for c in grasp),
-            rc.approach,
-            held,
-            moved_out,
-            sim,
-            time.perf_counter() - start,
+            success=reason is OutcomeReason.SUCCESS,
+            reason=reason,
+            kind=kind,
+            target=target,
+            grasp_point=None if grasp is None else tuple(float(c) for c in grasp),
+            approach=self.config.retrieval.approach,
+            held=held,
+            moved_out=moved_out,
+            sim_time=float(sim_time),
+            wall_time=time.perf_counter() - start,
         )
+
+
+@dataclasses.dataclass
+class _Motion:
+    """What an action's motion has done so far (kept when the simulation diverges)."""
+
+    sim_time: float = 0.0
+    touched_floor: bool = False
 
 
 def _resolve_waypoints(start: np.ndarray, waypoints) -> list[np.ndarray]:
