@@ -381,3 +381,16 @@ def test_cli_list_and_contact_sheet(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["--help"])
     assert info.value.code == 0
+
+
+def test_shape_tables_are_built_by_keyword():
+    # A positional ShapeParam("w", "m", 0.1, 0.2, 0.0, 1.0, "doc") hid which number is
+    # the sampling range and which the valid range; both dataclasses now refuse it.
+    from taichi_garment.garments import CategorySpec, ShapeParam
+
+    with pytest.raises(TypeError):
+        ShapeParam("w", "m", 0.1, 0.2, 0.0, 1.0, "doc")
+    param = ShapeParam(name="w", unit="m", low=0.1, high=0.2, vmin=0.0, vmax=1.0, doc="d")
+    assert param.sample_range({}) == (0.1, 0.2)
+    with pytest.raises(TypeError):
+        CategorySpec(CATEGORIES[0], (param,), (), 0.02, 0, (0.1, 0.2), "d", lambda p: None)

@@ -12,13 +12,8 @@ from taichi_garment.garments._geometry import (
     signed_area,
 )
 from taichi_garment.garments.mesh import BoundaryLoop, GarmentMesh
-from taichi_garment.garments.patterns import (
-    GarmentCategory,
-    Pattern,
-    ShapeError,
-    resolve_shape,
-    spec,
-)
+from taichi_garment.garments.outlines import Pattern, ShapeError
+from taichi_garment.garments.patterns import GarmentCategory, resolve_shape, spec
 
 #: Smallest and largest accepted target edge length, m.
 MIN_RESOLUTION, MAX_RESOLUTION = 0.001, 0.25

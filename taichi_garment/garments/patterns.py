@@ -19,14 +19,8 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from taichi_garment.garments._geometry import (
-    Segment,
-    arc,
-    bezier,
-    line,
-    mirror_right_half,
-    rotate_to_tag_change,
-)
+from taichi_garment.garments import outlines
+from taichi_garment.garments.outlines import Pattern
 
 
 class GarmentCategory(enum.Enum):
@@ -59,7 +53,7 @@ class GarmentCategory(enum.Enum):
 Bound = float | Callable[[Mapping[str, float]], float]
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class ShapeParam:
     """One shape parameter.
 
@@ -94,35 +88,21 @@ class ShapeParam:
 
 #: Every category also accepts these (not randomised).
 COMMON_PARAMS = (
-    # The generator replaces the sampled value by max(0.012, 0.9 x resolution) unless given.
+    # Unless given, the generator replaces the sampled value by
+    # generate.default_layer_gap(resolution) = max(12 mm, 1.2 x resolution).
     ShapeParam(
-        "layer_gap",
-        "m",
-        0.012,
-        0.012,
-        0.0,
-        0.1,
-        "rest separation of front and back layers away from seams",
+        name="layer_gap",
+        unit="m",
+        low=0.012,
+        high=0.012,
+        vmin=0.0,
+        vmax=0.1,
+        doc="rest separation of front and back layers away from seams",
     ),
 )
 
 
-@dataclasses.dataclass(frozen=True)
-class Pattern:
-    """A garment's flat outline plus how to label its triangles.
-
-    Attributes:
-        segments: closed counter-clockwise chain of outline pieces.
-        regions: region names (panel names without the front/back prefix).
-        region_of: maps (n, 2) pattern points (m) to (n,) int indices into ``regions``.
-    """
-
-    segments: tuple[Segment, ...]
-    regions: tuple[str, ...]
-    region_of: Callable[[np.ndarray], np.ndarray]
-
-
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class CategorySpec:
     """Static description of a category.
 
@@ -151,346 +131,11 @@ class CategorySpec:
         return tuple(p.name for p in self.params)
 
 
-class ShapeError(ValueError):
-    """Shape parameters that produce an impossible pattern."""
-
-
-def _require(cond: bool, message: str) -> None:
-    if not cond:
-        raise ShapeError(message)
-
-
-def _all(regions: int) -> Callable[[np.ndarray], np.ndarray]:
-    return lambda p: np.zeros(len(p), dtype=np.int64) + regions
-
-
-# ---------------------------------------------------------------- shared pieces
-
-
-def _neck(half_w: float, top: float, depth: float) -> Segment:
-    """Right half of a scooped neckline from the side-neck point to the centre front."""
-    return bezier(
-        (half_w, top),
-        (half_w, top - 0.6 * depth),
-        (0.5 * half_w, top - depth),
-        (0.0, top - depth),
-        opening="neck",
-    )
-
-
-def _sleeve_frame(p: Mapping[str, float], top: float):
-    """Shoulder S, underarm U, cuff C1 (lower) and C2 (upper) of the +x sleeve, m."""
-    half_w = 0.5 * p["width"]
-    theta = math.radians(p["sleeve_angle"])
-    d = np.array([math.cos(theta), -math.sin(theta)])
-    nrm = np.array([-math.sin(theta), -math.cos(theta)])
-    s = np.array([half_w - 0.01, top - p["shoulder_drop"]])
-    u = np.array([half_w, top - p["shoulder_drop"] - p["armhole_depth"]])
-    c2 = s + p["sleeve_length"] * d
-    c1 = c2 + p["sleeve_width"] * nrm
-    return s, u, c1, c2, d
-
-
-def _max_sleeve_angle(p: Mapping[str, float], top: float) -> float:
-    """Steepest sleeve angle (deg) that keeps an underarm seam and the cuff above y = 0."""
-    best = 0.0
-    for deg in np.arange(0.0, 50.01, 0.5):
-        q = dict(p, sleeve_angle=float(deg))
-        s, u, c1, _, d = _sleeve_frame(q, top)
-        if float(np.dot(c1 - u, d)) >= 0.03 and c1[1] >= 0.03:
-            best = float(deg)
-    return best
-
-
-def _upper_body(p: Mapping[str, float], top: float) -> tuple[list[Segment], np.ndarray]:
-    """Right half from the underarm U up to the centre neck: sleeve, shoulder, neckline."""
-    s, u, c1, c2, d = _sleeve_frame(p, top)
-    _require(
-        float(np.dot(c1 - u, d)) >= 0.01,
-        "sleeve too short for its angle/armhole (no underarm seam left)",
-    )
-    _require(c1[1] > 0.0, "sleeve cuff reaches below the garment's lowest edge")
-    n = np.array([0.5 * p["neck_width"], top])
-    _require(n[0] < s[0] - 0.02, "neck_width leaves no shoulder seam")
-    _require(p["neck_depth"] < p["armhole_depth"], "neck_depth must be < armhole_depth")
-    segs = [
-        line(u, c1),
-        line(c1, c2, "sleeve_right"),
-        line(c2, s),
-        line(s, n),
-        _neck(n[0], top, p["neck_depth"]),
-    ]
-    return segs, np.stack([u, s])
-
-
-def _sleeve_regions(u: np.ndarray, s: np.ndarray, extra: Callable | None = None):
-    """Region labeller: 0 body, 1 sleeve_left, 2 sleeve_right (outside the armhole line U-S)."""
-    us = s - u
-
-    def region_of(pts: np.ndarray) -> np.ndarray:
-        ax = np.abs(pts[:, 0])
-        rel = np.stack([ax - u[0], pts[:, 1] - u[1]], axis=1)
-        sleeve = (us[0] * rel[:, 1] - us[1] * rel[:, 0]) < 0
-        out = np.zeros(len(pts), dtype=np.int64)
-        out[sleeve & (pts[:, 0] < 0)] = 1
-        out[sleeve & (pts[:, 0] >= 0)] = 2
-        if extra is not None:
-            out = extra(pts, out)
-        return out
-
-    return region_of
-
-
-# ---------------------------------------------------------------- categories
-
-
-def _top(p: Mapping[str, float]) -> Pattern:
-    length, half_w = p["length"], 0.5 * p["width"]
-    upper, (u, s) = _upper_body(p, length)
-    right = [line((0.0, 0.0), (half_w, 0.0), "waist"), line((half_w, 0.0), u)] + upper
-    segs = rotate_to_tag_change(mirror_right_half(right))
-    return Pattern(tuple(segs), ("body", "sleeve_left", "sleeve_right"), _sleeve_regions(u, s))
-
-
-def _onesie(p: Mapping[str, float]) -> Pattern:
-    length, half_w = p["length"], 0.5 * p["width"]
-    upper, (u, s) = _upper_body(p, length)
-    r = p["crotch_radius"]
-    apex = p["leg_length"]
-    x_in = half_w - p["leg_width"]
-    _require(x_in >= r, "leg_width too large: legs would overlap at the crotch")
-    _require(apex - r >= 0.02, "leg_length must exceed crotch_radius + 0.02 m")
-    _require(u[1] > apex + 0.08, "leg_length too long for this body length")
-    right = [
-        arc((0.0, apex - r), r, r, 0.5 * math.pi, 0.0),
-        line((r, apex - r), (x_in, 0.0)),
-        line((x_in, 0.0), (half_w, 0.0), "leg_right"),
-        line((half_w, 0.0), u),
-    ] + upper
-    segs = rotate_to_tag_change(mirror_right_half(right))
-
-    def legs(pts, out):
-        leg = pts[:, 1] < apex - r
-        out[leg & (pts[:, 0] < 0)] = 3
-        out[leg & (pts[:, 0] >= 0)] = 4
-        return out
-
-    regions = ("body", "sleeve_left", "sleeve_right", "leg_left", "leg_right")
-    return Pattern(tuple(segs), regions, _sleeve_regions(u, s, legs))
-
-
-def _dress(p: Mapping[str, float]) -> Pattern:
-    length = p["length"]
-    hb, hw, hh = 0.5 * p["bust_width"], 0.5 * p["waist_width"], 0.5 * p["hem_width"]
-    hs, hn = 0.5 * p["shoulder_width"], 0.5 * p["neck_width"]
-    y_waist = length - p["bodice_length"]
-    y_shoulder = length - p["shoulder_drop"]
-    y_arm = y_shoulder - p["armhole_depth"]
-    _require(y_arm > y_waist + 0.03, "armhole_depth + shoulder_drop must be < bodice_length")
-    _require(y_waist > 0.15, "bodice_length leaves less than 0.15 m of skirt")
-    _require(hs < hb - 0.01, "shoulder_width must be < bust_width - 0.02 m")
-    _require(hn < hs - 0.02, "neck_width must be < shoulder_width - 0.04 m")
-    _require(p["neck_depth"] < y_shoulder - y_waist, "neck_depth reaches the waist")
-    armhole = bezier(
-        (hb, y_arm),
-        (hb - 0.6 * (hb - hs), y_arm),
-        (hs, y_arm + 0.5 * (y_shoulder - y_arm)),
-        (hs, y_shoulder),
-        opening="armhole_right",
-    )
-    right = [
-        line((0.0, 0.0), (hh, 0.0), "hem"),
-        line((hh, 0.0), (hw, y_waist)),
-        line((hw, y_waist), (hb, y_arm)),
-        armhole,
-        line((hs, y_shoulder), (hn, length)),
-        _neck(hn, length, p["neck_depth"]),
-    ]
-    segs = rotate_to_tag_change(mirror_right_half(right))
-
-    def region_of(pts):
-        return (pts[:, 1] < y_waist).astype(np.int64)
-
-    return Pattern(tuple(segs), ("bodice", "skirt"), region_of)
-
-
-def _trousers(p: Mapping[str, float]) -> Pattern:
-    length, rise, r = p["length"], p["rise"], p["crotch_radius"]
-    hw, hh = 0.5 * p["waist_width"], 0.5 * p["hip_width"]
-    x_out = hh + p["hem_flare"]
-    x_in = x_out - p["hem_width"]
-    apex = length - rise
-    _require(hh >= hw, "hip_width must be >= waist_width")
-    _require(x_in >= r, "hem_width too large: legs would overlap (needs x_in >= crotch_radius)")
-    right = [
-        arc((0.0, apex - r), r, r, 0.5 * math.pi, 0.0),
-        line((r, apex - r), (x_in, 0.0)),
-        line((x_in, 0.0), (x_out, 0.0), "leg_right"),
-        line((x_out, 0.0), (hh, length - 0.55 * rise)),
-        line((hh, length - 0.55 * rise), (hw, length)),
-        line((hw, length), (0.0, length), "waist"),
-    ]
-    segs = rotate_to_tag_change(mirror_right_half(right))
-
-    def region_of(pts):
-        return (pts[:, 0] >= 0).astype(np.int64)
-
-    return Pattern(tuple(segs), ("left", "right"), region_of)
-
-
-def _underpants(p: Mapping[str, float]) -> Pattern:
-    hw, height = 0.5 * p["width"], p["height"]
-    hc, side = 0.5 * p["crotch_width"], p["side_height"]
-    y_leg = height - side
-    _require(hc < hw - 0.04, "crotch_width must be < width - 0.08 m")
-    _require(y_leg > 0.05, "side_height leaves no leg opening (needs height - side > 0.05 m)")
-    leg = bezier(
-        (hc, 0.0),
-        (hc, 0.45 * y_leg),
-        (hc + 0.35 * (hw - hc), y_leg),
-        (hw, y_leg),
-        opening="leg_right",
-    )
-    right = [
-        line((0.0, 0.0), (hc, 0.0)),
-        leg,
-        line((hw, y_leg), (hw, height)),
-        line((hw, height), (0.0, height), "waist"),
-    ]
-    segs = rotate_to_tag_change(mirror_right_half(right))
-
-    def region_of(pts):
-        return (pts[:, 1] < 0.5 * y_leg).astype(np.int64)
-
-    return Pattern(tuple(segs), ("body", "gusset"), region_of)
-
-
-def _skirt(p: Mapping[str, float]) -> Pattern:
-    # A flared skirt is a cone frustum; flattened, waist and hem are concentric arcs.
-    length = p["length"]
-    a, b = 0.5 * p["waist_width"], 0.5 * p["hem_width"]
-    _require(b - a >= 0.01, "hem_width must be >= waist_width + 0.02 m")
-    sin_phi = (b - a) / length
-    _require(sin_phi <= 0.8, "flare too large for this length ((hem-waist)/2 <= 0.8 length)")
-    phi = math.asin(sin_phi)
-    r1 = a / sin_phi
-    r2 = r1 + length
-    apex = np.array([0.0, r2])
-    n = 24
-    hem = arc(apex, r2, r2, -0.5 * math.pi, -0.5 * math.pi + phi, "hem", n)
-    waist = arc(apex, r1, r1, -0.5 * math.pi + phi, -0.5 * math.pi, "waist", n)
-    right = [hem, line(hem.points[-1], waist.points[0]), waist]
-    segs = rotate_to_tag_change(mirror_right_half(right))
-    return Pattern(tuple(segs), ("body",), _all(0))
-
-
-def _hat(p: Mapping[str, float]) -> Pattern:
-    half_w, height = 0.5 * p["width"], p["height"]
-    hb, flare = p["brim_depth"], p["brim_flare"]
-    _require(flare <= hb + 1e-12, "brim_flare must be <= brim_depth")
-    _require(height - hb >= 0.06, "height - brim_depth must be >= 0.06 m")
-    hc = half_w - flare
-    dome = min(0.8 * hc, height - hb - 0.01)
-    side = height - hb - dome
-    right = [line((0.0, 0.0), (half_w, 0.0), "head")]
-    if hb > 1e-6:
-        right.append(line((half_w, 0.0), (hc, hb)))
-    if side > 1e-6:
-        right.append(line((hc, hb), (hc, hb + side)))
-    right.append(arc((0.0, hb + side), hc, dome, 0.0, 0.5 * math.pi))
-    segs = rotate_to_tag_change(mirror_right_half(right))
-
-    def region_of(pts):
-        return (pts[:, 1] < hb).astype(np.int64)
-
-    return Pattern(tuple(segs), ("crown", "brim"), region_of)
-
-
-def _scarf(p: Mapping[str, float]) -> Pattern:
-    length, half_w, rc = p["length"], 0.5 * p["width"], p["corner_radius"]
-    _require(rc < half_w - 0.01, "corner_radius must be < width / 2 - 0.01 m")
-    # Counter-clockwise rounded rectangle; every edge is sewn (a closed two-layer tube).
-    x0, x1, y0, y1 = -half_w, half_w, 0.0, length
-    h = 0.5 * math.pi
-    segs = [
-        line((x0 + rc, y0), (x1 - rc, y0)),
-        arc((x1 - rc, y0 + rc), rc, rc, -h, 0.0, n=8),
-        line((x1, y0 + rc), (x1, y1 - rc)),
-        arc((x1 - rc, y1 - rc), rc, rc, 0.0, h, n=8),
-        line((x1 - rc, y1), (x0 + rc, y1)),
-        arc((x0 + rc, y1 - rc), rc, rc, h, 2 * h, n=8),
-        line((x0, y1 - rc), (x0, y0 + rc)),
-        arc((x0 + rc, y0 + rc), rc, rc, 2 * h, 3 * h, n=8),
-    ]
-    return Pattern(tuple(segs), ("body",), _all(0))
-
-
-_FINGER_RATIO = (0.88, 1.0, 0.94, 0.74)  # index, middle, ring, little relative to middle
-_FINGERS = ("index", "middle", "ring", "little")
-
-
-def _glove(p: Mapping[str, float]) -> Pattern:
-    length, half_w = p["length"], 0.5 * p["palm_width"]
-    gap, flen = p["finger_gap"], p["finger_length"]
-    knuckle = length - flen
-    fw = (p["palm_width"] - 3.0 * gap) / 4.0
-    _require(fw >= 0.01, "fingers narrower than 0.01 m: reduce finger_gap or widen palm")
-    beta = math.radians(p["thumb_angle"])
-    tw, tl = p["thumb_width"], p["thumb_length"]
-    axis = np.array([math.sin(beta), math.cos(beta)])
-    a = np.array([half_w, knuckle - p["thumb_offset"]])
-    b = a + np.array([0.0, tw / math.sin(beta)])
-    _require(a[1] >= 0.03, "thumb_offset puts the thumb below the wrist")
-    _require(b[1] <= knuckle - 0.005, "thumb too wide/low-angled for thumb_offset")
-    a_tip = a + tl * axis
-    b_len = tl - (b[1] - a[1]) * math.cos(beta)
-    _require(b_len >= 0.01, "thumb_length too short for its width and angle")
-    b_tip = b + b_len * axis
-    centre = 0.5 * (a_tip + b_tip)
-    a0 = math.atan2(*(a_tip - centre)[::-1])
-
-    segs = [
-        line((-half_w, 0.0), (half_w, 0.0), "wrist"),
-        line((half_w, 0.0), a),
-        line(a, a_tip),
-        arc(centre, 0.5 * tw, 0.5 * tw, a0, a0 + math.pi, n=16),
-        line(b_tip, b),
-    ]
-    # Fingers from the thumb side (+x) to the little finger (-x).
-    rg = 0.5 * gap
-    x_right = half_w
-    finger_x = []
-    for i, ratio in enumerate(_FINGER_RATIO):
-        x_left = x_right - fw
-        finger_x.append((x_left, x_right))
-        top = knuckle + ratio * flen - 0.5 * fw
-        base_r = knuckle if i == 0 else knuckle + rg
-        base_l = knuckle if i == 3 else knuckle + rg
-        start = b if i == 0 else (x_right, base_r)
-        segs.append(line(start, (x_right, top)))
-        segs.append(arc((x_right - 0.5 * fw, top), 0.5 * fw, 0.5 * fw, 0.0, math.pi, n=16))
-        segs.append(line((x_left, top), (x_left, base_l)))
-        if i < 3:
-            # Concave notch between fingers, traversed clockwise.
-            segs.append(arc((x_left - rg, knuckle + rg), rg, rg, 0.0, -math.pi, n=8))
-        x_right = x_left - gap
-    segs.append(line((-half_w, knuckle), (-half_w, 0.0)))
-
-    def region_of(pts):
-        out = np.zeros(len(pts), dtype=np.int64)
-        out[pts[:, 0] > half_w] = 1
-        above = pts[:, 1] > knuckle
-        for k, (xl, xr) in enumerate(finger_x):
-            out[above & (pts[:, 0] >= xl - rg) & (pts[:, 0] <= xr + rg)] = 2 + k
-        return out
-
-    return Pattern(tuple(segs), ("palm", "thumb") + _FINGERS, region_of)
-
-
 # ---------------------------------------------------------------- parameter tables
 
 
 def _upper_params(
+    *,
     length_range,
     width_range,
     sleeve_range,
@@ -502,23 +147,87 @@ def _upper_params(
     top: Callable[[Mapping[str, float]], float],
 ):
     return (
-        ShapeParam("length", "m", *length_range, 0.2, 1.5, "side-neck point to lowest hem"),
-        ShapeParam("width", "m", *width_range, 0.15, 1.0, "flat chest width"),
-        ShapeParam("armhole_depth", "m", *armhole, 0.05, 0.5, "shoulder point to underarm"),
-        ShapeParam("shoulder_drop", "m", *drop, 0.0, 0.15, "side-neck point to shoulder point"),
-        ShapeParam("sleeve_length", "m", *sleeve_range, 0.04, 0.9, "shoulder to cuff"),
-        ShapeParam("sleeve_width", "m", *sleeve_w, 0.04, 0.3, "flat cuff width"),
         ShapeParam(
-            "sleeve_angle",
-            "deg",
-            lambda q: min(8.0, _max_sleeve_angle(dict(q, sleeve_angle=0.0), top(q))),
-            lambda q: min(45.0, _max_sleeve_angle(dict(q, sleeve_angle=0.0), top(q))),
-            0.0,
-            60.0,
-            "sleeve axis below horizontal",
+            name="length",
+            unit="m",
+            low=length_range[0],
+            high=length_range[1],
+            vmin=0.2,
+            vmax=1.5,
+            doc="side-neck point to lowest hem",
         ),
-        ShapeParam("neck_width", "m", *neck_w, 0.05, 0.5, "flat neck opening width"),
-        ShapeParam("neck_depth", "m", *neck_d, 0.005, 0.3, "neckline dip below side-neck"),
+        ShapeParam(
+            name="width",
+            unit="m",
+            low=width_range[0],
+            high=width_range[1],
+            vmin=0.15,
+            vmax=1.0,
+            doc="flat chest width",
+        ),
+        ShapeParam(
+            name="armhole_depth",
+            unit="m",
+            low=armhole[0],
+            high=armhole[1],
+            vmin=0.05,
+            vmax=0.5,
+            doc="shoulder point to underarm",
+        ),
+        ShapeParam(
+            name="shoulder_drop",
+            unit="m",
+            low=drop[0],
+            high=drop[1],
+            vmin=0.0,
+            vmax=0.15,
+            doc="side-neck point to shoulder point",
+        ),
+        ShapeParam(
+            name="sleeve_length",
+            unit="m",
+            low=sleeve_range[0],
+            high=sleeve_range[1],
+            vmin=0.04,
+            vmax=0.9,
+            doc="shoulder to cuff",
+        ),
+        ShapeParam(
+            name="sleeve_width",
+            unit="m",
+            low=sleeve_w[0],
+            high=sleeve_w[1],
+            vmin=0.04,
+            vmax=0.3,
+            doc="flat cuff width",
+        ),
+        ShapeParam(
+            name="sleeve_angle",
+            unit="deg",
+            low=lambda q: min(8.0, outlines.max_sleeve_angle(dict(q, sleeve_angle=0.0), top(q))),
+            high=lambda q: min(45.0, outlines.max_sleeve_angle(dict(q, sleeve_angle=0.0), top(q))),
+            vmin=0.0,
+            vmax=60.0,
+            doc="sleeve axis below horizontal",
+        ),
+        ShapeParam(
+            name="neck_width",
+            unit="m",
+            low=neck_w[0],
+            high=neck_w[1],
+            vmin=0.05,
+            vmax=0.5,
+            doc="flat neck opening width",
+        ),
+        ShapeParam(
+            name="neck_depth",
+            unit="m",
+            low=neck_d[0],
+            high=neck_d[1],
+            vmin=0.005,
+            vmax=0.3,
+            doc="neckline dip below side-neck",
+        ),
     )
 
 
@@ -535,279 +244,525 @@ def _register(spec: CategorySpec) -> None:
 
 _register(
     CategorySpec(
-        GarmentCategory.TOP,
-        _upper_params(
-            (0.60, 0.75),
-            (0.44, 0.56),
-            (0.14, 0.62),
-            (0.11, 0.16),
-            (0.20, 0.25),
-            (0.03, 0.06),
-            (0.16, 0.21),
-            (0.02, 0.08),
-            _length,
+        category=GarmentCategory.TOP,
+        params=_upper_params(
+            length_range=(0.60, 0.75),
+            width_range=(0.44, 0.56),
+            sleeve_range=(0.14, 0.62),
+            sleeve_w=(0.11, 0.16),
+            armhole=(0.20, 0.25),
+            drop=(0.03, 0.06),
+            neck_w=(0.16, 0.21),
+            neck_d=(0.02, 0.08),
+            top=_length,
         ),
-        ("neck", "sleeve_left", "sleeve_right", "waist"),
-        0.024,
-        1,
-        (0.60, 0.75),
-        "adult T-shirt/long-sleeve top; length along y (side-neck to hem)",
-        _top,
+        openings=("neck", "sleeve_left", "sleeve_right", "waist"),
+        default_resolution=0.024,
+        size_axis=1,
+        size_range=(0.60, 0.75),
+        description="adult T-shirt/long-sleeve top; length along y (side-neck to hem)",
+        build=outlines.top,
     )
 )
 
 _register(
     CategorySpec(
-        GarmentCategory.ONESIE,
-        _upper_params(
-            (0.50, 0.80),
-            (0.26, 0.36),
-            (0.08, 0.32),
-            (0.07, 0.10),
-            (0.10, 0.14),
-            (0.01, 0.03),
-            (0.09, 0.13),
-            (0.015, 0.04),
-            _length,
+        category=GarmentCategory.ONESIE,
+        params=_upper_params(
+            length_range=(0.50, 0.80),
+            width_range=(0.26, 0.36),
+            sleeve_range=(0.08, 0.32),
+            sleeve_w=(0.07, 0.10),
+            armhole=(0.10, 0.14),
+            drop=(0.01, 0.03),
+            neck_w=(0.09, 0.13),
+            neck_d=(0.015, 0.04),
+            top=_length,
         )
         + (
             ShapeParam(
-                "leg_length",
-                "m",
-                0.06,
-                lambda q: 0.40 * q["length"],
-                0.03,
-                0.6,
-                "crotch to leg hem",
+                name="leg_length",
+                unit="m",
+                low=0.06,
+                high=lambda q: 0.40 * q["length"],
+                vmin=0.03,
+                vmax=0.6,
+                doc="crotch to leg hem",
             ),
             ShapeParam(
-                "leg_width",
-                "m",
-                0.08,
-                lambda q: min(0.12, 0.5 * q["width"] - 0.05),
-                0.03,
-                0.4,
-                "flat leg hem width",
+                name="leg_width",
+                unit="m",
+                low=0.08,
+                high=lambda q: min(0.12, 0.5 * q["width"] - 0.05),
+                vmin=0.03,
+                vmax=0.4,
+                doc="flat leg hem width",
             ),
-            ShapeParam("crotch_radius", "m", 0.025, 0.035, 0.005, 0.1, "rounding of the crotch"),
+            ShapeParam(
+                name="crotch_radius",
+                unit="m",
+                low=0.025,
+                high=0.035,
+                vmin=0.005,
+                vmax=0.1,
+                doc="rounding of the crotch",
+            ),
         ),
-        ("leg_left", "leg_right", "neck", "sleeve_left", "sleeve_right"),
-        0.016,
-        1,
-        (0.50, 0.80),
-        "baby/child romper (size ~3 months to 4 years): sleeves and legs; length along y",
-        _onesie,
+        openings=("leg_left", "leg_right", "neck", "sleeve_left", "sleeve_right"),
+        default_resolution=0.016,
+        size_axis=1,
+        size_range=(0.50, 0.80),
+        description=(
+            "baby/child romper (size ~3 months to 4 years): sleeves and legs; length along y"
+        ),
+        build=outlines.onesie,
     )
 )
 
 _register(
     CategorySpec(
-        GarmentCategory.DRESS,
-        (
-            ShapeParam("length", "m", 0.80, 1.20, 0.4, 1.8, "side-neck point to hem"),
-            ShapeParam("bust_width", "m", 0.38, 0.48, 0.2, 0.8, "flat width at the underarm"),
+        category=GarmentCategory.DRESS,
+        params=(
             ShapeParam(
-                "waist_width",
-                "m",
-                0.32,
-                lambda q: q["bust_width"],
-                0.15,
-                0.8,
-                "flat width at the waist",
+                name="length",
+                unit="m",
+                low=0.80,
+                high=1.20,
+                vmin=0.4,
+                vmax=1.8,
+                doc="side-neck point to hem",
             ),
             ShapeParam(
-                "hem_width",
-                "m",
-                lambda q: q["bust_width"],
-                lambda q: q["bust_width"] + 0.45,
-                0.2,
-                2.0,
-                "flat width at the hem (flare)",
-            ),
-            ShapeParam("bodice_length", "m", 0.34, 0.42, 0.15, 0.8, "side-neck point to waist"),
-            ShapeParam("armhole_depth", "m", 0.17, 0.22, 0.05, 0.5, "shoulder point to underarm"),
-            ShapeParam("shoulder_drop", "m", 0.03, 0.05, 0.0, 0.15, "side-neck to shoulder point"),
-            ShapeParam(
-                "shoulder_width",
-                "m",
-                0.28,
-                lambda q: min(0.36, q["bust_width"] - 0.04),
-                0.1,
-                0.8,
-                "flat width between shoulder points",
+                name="bust_width",
+                unit="m",
+                low=0.38,
+                high=0.48,
+                vmin=0.2,
+                vmax=0.8,
+                doc="flat width at the underarm",
             ),
             ShapeParam(
-                "neck_width",
-                "m",
-                0.16,
-                lambda q: min(0.22, q["shoulder_width"] - 0.06),
-                0.05,
-                0.6,
-                "flat neck opening width",
+                name="waist_width",
+                unit="m",
+                low=0.32,
+                high=lambda q: q["bust_width"],
+                vmin=0.15,
+                vmax=0.8,
+                doc="flat width at the waist",
             ),
-            ShapeParam("neck_depth", "m", 0.04, 0.14, 0.005, 0.4, "neckline dip"),
+            ShapeParam(
+                name="hem_width",
+                unit="m",
+                low=lambda q: q["bust_width"],
+                high=lambda q: q["bust_width"] + 0.45,
+                vmin=0.2,
+                vmax=2.0,
+                doc="flat width at the hem (flare)",
+            ),
+            ShapeParam(
+                name="bodice_length",
+                unit="m",
+                low=0.34,
+                high=0.42,
+                vmin=0.15,
+                vmax=0.8,
+                doc="side-neck point to waist",
+            ),
+            ShapeParam(
+                name="armhole_depth",
+                unit="m",
+                low=0.17,
+                high=0.22,
+                vmin=0.05,
+                vmax=0.5,
+                doc="shoulder point to underarm",
+            ),
+            ShapeParam(
+                name="shoulder_drop",
+                unit="m",
+                low=0.03,
+                high=0.05,
+                vmin=0.0,
+                vmax=0.15,
+                doc="side-neck to shoulder point",
+            ),
+            ShapeParam(
+                name="shoulder_width",
+                unit="m",
+                low=0.28,
+                high=lambda q: min(0.36, q["bust_width"] - 0.04),
+                vmin=0.1,
+                vmax=0.8,
+                doc="flat width between shoulder points",
+            ),
+            ShapeParam(
+                name="neck_width",
+                unit="m",
+                low=0.16,
+                high=lambda q: min(0.22, q["shoulder_width"] - 0.06),
+                vmin=0.05,
+                vmax=0.6,
+                doc="flat neck opening width",
+            ),
+            ShapeParam(
+                name="neck_depth",
+                unit="m",
+                low=0.04,
+                high=0.14,
+                vmin=0.005,
+                vmax=0.4,
+                doc="neckline dip",
+            ),
         ),
-        ("armhole_left", "armhole_right", "hem", "neck"),
-        0.027,
-        1,
-        (0.80, 1.20),
-        "sleeveless A-line dress; length along y (side-neck to hem)",
-        _dress,
+        openings=("armhole_left", "armhole_right", "hem", "neck"),
+        default_resolution=0.027,
+        size_axis=1,
+        size_range=(0.80, 1.20),
+        description="sleeveless A-line dress; length along y (side-neck to hem)",
+        build=outlines.dress,
     )
 )
 
 _register(
     CategorySpec(
-        GarmentCategory.TROUSERS,
-        (
-            ShapeParam("length", "m", 0.90, 1.10, 0.3, 1.5, "waist to hem"),
-            ShapeParam("waist_width", "m", 0.34, 0.44, 0.15, 0.8, "flat waist width"),
+        category=GarmentCategory.TROUSERS,
+        params=(
             ShapeParam(
-                "hip_width",
-                "m",
-                lambda q: q["waist_width"] + 0.03,
-                lambda q: q["waist_width"] + 0.10,
-                0.15,
-                0.9,
-                "flat hip width",
+                name="length", unit="m", low=0.90, high=1.10, vmin=0.3, vmax=1.5, doc="waist to hem"
             ),
-            ShapeParam("rise", "m", 0.24, 0.32, 0.1, 0.6, "waist to crotch"),
-            ShapeParam("crotch_radius", "m", 0.03, 0.045, 0.005, 0.15, "rounding of the crotch"),
-            ShapeParam("hem_flare", "m", 0.0, 0.04, -0.1, 0.3, "outer hem beyond the hip line"),
             ShapeParam(
-                "hem_width",
-                "m",
-                0.15,
-                lambda q: min(
+                name="waist_width",
+                unit="m",
+                low=0.34,
+                high=0.44,
+                vmin=0.15,
+                vmax=0.8,
+                doc="flat waist width",
+            ),
+            ShapeParam(
+                name="hip_width",
+                unit="m",
+                low=lambda q: q["waist_width"] + 0.03,
+                high=lambda q: q["waist_width"] + 0.10,
+                vmin=0.15,
+                vmax=0.9,
+                doc="flat hip width",
+            ),
+            ShapeParam(
+                name="rise",
+                unit="m",
+                low=0.24,
+                high=0.32,
+                vmin=0.1,
+                vmax=0.6,
+                doc="waist to crotch",
+            ),
+            ShapeParam(
+                name="crotch_radius",
+                unit="m",
+                low=0.03,
+                high=0.045,
+                vmin=0.005,
+                vmax=0.15,
+                doc="rounding of the crotch",
+            ),
+            ShapeParam(
+                name="hem_flare",
+                unit="m",
+                low=0.0,
+                high=0.04,
+                vmin=-0.1,
+                vmax=0.3,
+                doc="outer hem beyond the hip line",
+            ),
+            ShapeParam(
+                name="hem_width",
+                unit="m",
+                low=0.15,
+                high=lambda q: min(
                     0.24, 0.5 * q["hip_width"] + q["hem_flare"] - q["crotch_radius"] - 0.01
                 ),
-                0.05,
-                0.6,
-                "flat width of each leg at the hem",
+                vmin=0.05,
+                vmax=0.6,
+                doc="flat width of each leg at the hem",
             ),
         ),
-        ("leg_left", "leg_right", "waist"),
-        0.026,
-        1,
-        (0.90, 1.10),
-        "long trousers; length along y (waist to hem)",
-        _trousers,
+        openings=("leg_left", "leg_right", "waist"),
+        default_resolution=0.026,
+        size_axis=1,
+        size_range=(0.90, 1.10),
+        description="long trousers; length along y (waist to hem)",
+        build=outlines.trousers,
     )
 )
 
 _register(
     CategorySpec(
-        GarmentCategory.UNDERPANTS,
-        (
-            ShapeParam("width", "m", 0.26, 0.34, 0.12, 0.6, "flat waist width (x extent)"),
-            ShapeParam("height", "m", 0.20, 0.27, 0.1, 0.5, "waist to crotch"),
-            ShapeParam("crotch_width", "m", 0.06, 0.11, 0.02, 0.3, "flat gusset width"),
-            ShapeParam("side_height", "m", 0.04, 0.10, 0.0, 0.4, "side seam length"),
-        ),
-        ("leg_left", "leg_right", "waist"),
-        0.0095,
-        0,
-        (0.25, 0.35),
-        "briefs; width (waist) along x, waist at +y",
-        _underpants,
-    )
-)
-
-_register(
-    CategorySpec(
-        GarmentCategory.SKIRT,
-        (
-            ShapeParam("length", "m", 0.40, 0.62, 0.15, 1.4, "waist to hem along the centre"),
-            ShapeParam("waist_width", "m", 0.30, 0.42, 0.15, 0.8, "flat waist width (chord)"),
+        category=GarmentCategory.UNDERPANTS,
+        params=(
             ShapeParam(
-                "hem_width",
-                "m",
-                lambda q: q["waist_width"] + 0.05,
-                lambda q: q["waist_width"] + min(0.5, 1.2 * q["length"]),
-                0.17,
-                2.5,
-                "flat hem width (chord)",
+                name="width",
+                unit="m",
+                low=0.26,
+                high=0.34,
+                vmin=0.12,
+                vmax=0.6,
+                doc="flat waist width (x extent)",
             ),
-        ),
-        ("hem", "waist"),
-        0.02,
-        1,
-        (0.40, 0.70),
-        "flared (A-line) skirt: concentric waist and hem arcs; waist at +y",
-        _skirt,
-    )
-)
-
-_register(
-    CategorySpec(
-        GarmentCategory.HAT,
-        (
-            ShapeParam("width", "m", 0.20, 0.30, 0.1, 0.6, "flat width at the opening (x extent)"),
-            ShapeParam("height", "m", 0.16, 0.24, 0.08, 0.5, "opening to crown top"),
-            ShapeParam("brim_depth", "m", 0.0, 0.06, 0.0, 0.2, "height of the flared brim band"),
             ShapeParam(
-                "brim_flare",
-                "m",
-                0.0,
-                lambda q: min(0.04, q["brim_depth"]),
-                0.0,
-                0.1,
-                "brim overhang beyond the crown, each side",
+                name="height",
+                unit="m",
+                low=0.20,
+                high=0.27,
+                vmin=0.1,
+                vmax=0.5,
+                doc="waist to crotch",
             ),
-        ),
-        ("head",),
-        0.0085,
-        0,
-        (0.20, 0.30),
-        "beanie (brim_depth 0) to bucket hat; crown at +y, head opening at -y",
-        _hat,
-    )
-)
-
-_register(
-    CategorySpec(
-        GarmentCategory.SCARF,
-        (
-            ShapeParam("length", "m", 1.20, 1.80, 0.3, 3.0, "end to end (y extent)"),
-            ShapeParam("width", "m", 0.15, 0.30, 0.05, 0.8, "flat width (x extent)"),
-            ShapeParam("corner_radius", "m", 0.005, 0.03, 0.0, 0.2, "rounding of the corners"),
-        ),
-        (),
-        0.021,
-        1,
-        (1.20, 1.80),
-        "flat two-layer closed strip (a flattened knit tube): no openings; length along y",
-        _scarf,
-    )
-)
-
-_register(
-    CategorySpec(
-        GarmentCategory.GLOVE,
-        (
-            ShapeParam("length", "m", 0.22, 0.28, 0.1, 0.5, "wrist edge to middle fingertip"),
-            ShapeParam("palm_width", "m", 0.085, 0.11, 0.05, 0.2, "flat palm/cuff width"),
-            ShapeParam("finger_length", "m", 0.07, 0.095, 0.03, 0.15, "middle finger length"),
-            ShapeParam("finger_gap", "m", 0.007, 0.011, 0.002, 0.03, "gap between fingers"),
-            ShapeParam("thumb_length", "m", 0.05, 0.07, 0.02, 0.12, "thumb (lower edge) length"),
-            ShapeParam("thumb_width", "m", 0.020, 0.026, 0.01, 0.05, "flat thumb width"),
-            ShapeParam("thumb_angle", "deg", 35.0, 55.0, 20.0, 80.0, "thumb axis from +y"),
             ShapeParam(
-                "thumb_offset",
-                "m",
-                0.065,
-                0.085,
-                0.02,
-                0.2,
-                "knuckle line to the thumb's lower root",
+                name="crotch_width",
+                unit="m",
+                low=0.06,
+                high=0.11,
+                vmin=0.02,
+                vmax=0.3,
+                doc="flat gusset width",
+            ),
+            ShapeParam(
+                name="side_height",
+                unit="m",
+                low=0.04,
+                high=0.10,
+                vmin=0.0,
+                vmax=0.4,
+                doc="side seam length",
             ),
         ),
-        ("wrist",),
-        0.006,
-        1,
-        (0.22, 0.28),
-        "five-finger glove, thumb on +x; wrist at -y, fingers at +y",
-        _glove,
+        openings=("leg_left", "leg_right", "waist"),
+        default_resolution=0.0095,
+        size_axis=0,
+        size_range=(0.25, 0.35),
+        description="briefs; width (waist) along x, waist at +y",
+        build=outlines.underpants,
+    )
+)
+
+_register(
+    CategorySpec(
+        category=GarmentCategory.SKIRT,
+        params=(
+            ShapeParam(
+                name="length",
+                unit="m",
+                low=0.40,
+                high=0.62,
+                vmin=0.15,
+                vmax=1.4,
+                doc="waist to hem along the centre",
+            ),
+            ShapeParam(
+                name="waist_width",
+                unit="m",
+                low=0.30,
+                high=0.42,
+                vmin=0.15,
+                vmax=0.8,
+                doc="flat waist width (chord)",
+            ),
+            ShapeParam(
+                name="hem_width",
+                unit="m",
+                low=lambda q: q["waist_width"] + 0.05,
+                high=lambda q: q["waist_width"] + min(0.5, 1.2 * q["length"]),
+                vmin=0.17,
+                vmax=2.5,
+                doc="flat hem width (chord)",
+            ),
+        ),
+        openings=("hem", "waist"),
+        default_resolution=0.02,
+        size_axis=1,
+        size_range=(0.40, 0.70),
+        description="flared (A-line) skirt: concentric waist and hem arcs; waist at +y",
+        build=outlines.skirt,
+    )
+)
+
+_register(
+    CategorySpec(
+        category=GarmentCategory.HAT,
+        params=(
+            ShapeParam(
+                name="width",
+                unit="m",
+                low=0.20,
+                high=0.30,
+                vmin=0.1,
+                vmax=0.6,
+                doc="flat width at the opening (x extent)",
+            ),
+            ShapeParam(
+                name="height",
+                unit="m",
+                low=0.16,
+                high=0.24,
+                vmin=0.08,
+                vmax=0.5,
+                doc="opening to crown top",
+            ),
+            ShapeParam(
+                name="brim_depth",
+                unit="m",
+                low=0.0,
+                high=0.06,
+                vmin=0.0,
+                vmax=0.2,
+                doc="height of the flared brim band",
+            ),
+            ShapeParam(
+                name="brim_flare",
+                unit="m",
+                low=0.0,
+                high=lambda q: min(0.04, q["brim_depth"]),
+                vmin=0.0,
+                vmax=0.1,
+                doc="brim overhang beyond the crown, each side",
+            ),
+        ),
+        openings=("head",),
+        default_resolution=0.0085,
+        size_axis=0,
+        size_range=(0.20, 0.30),
+        description="beanie (brim_depth 0) to bucket hat; crown at +y, head opening at -y",
+        build=outlines.hat,
+    )
+)
+
+_register(
+    CategorySpec(
+        category=GarmentCategory.SCARF,
+        params=(
+            ShapeParam(
+                name="length",
+                unit="m",
+                low=1.20,
+                high=1.80,
+                vmin=0.3,
+                vmax=3.0,
+                doc="end to end (y extent)",
+            ),
+            ShapeParam(
+                name="width",
+                unit="m",
+                low=0.15,
+                high=0.30,
+                vmin=0.05,
+                vmax=0.8,
+                doc="flat width (x extent)",
+            ),
+            ShapeParam(
+                name="corner_radius",
+                unit="m",
+                low=0.005,
+                high=0.03,
+                vmin=0.0,
+                vmax=0.2,
+                doc="rounding of the corners",
+            ),
+        ),
+        openings=(),
+        default_resolution=0.021,
+        size_axis=1,
+        size_range=(1.20, 1.80),
+        description=(
+            "flat two-layer closed strip (a flattened knit tube): no openings; length along y"
+        ),
+        build=outlines.scarf,
+    )
+)
+
+_register(
+    CategorySpec(
+        category=GarmentCategory.GLOVE,
+        params=(
+            ShapeParam(
+                name="length",
+                unit="m",
+                low=0.22,
+                high=0.28,
+                vmin=0.1,
+                vmax=0.5,
+                doc="wrist edge to middle fingertip",
+            ),
+            ShapeParam(
+                name="palm_width",
+                unit="m",
+                low=0.085,
+                high=0.11,
+                vmin=0.05,
+                vmax=0.2,
+                doc="flat palm/cuff width",
+            ),
+            ShapeParam(
+                name="finger_length",
+                unit="m",
+                low=0.07,
+                high=0.095,
+                vmin=0.03,
+                vmax=0.15,
+                doc="middle finger length",
+            ),
+            ShapeParam(
+                name="finger_gap",
+                unit="m",
+                low=0.007,
+                high=0.011,
+                vmin=0.002,
+                vmax=0.03,
+                doc="gap between fingers",
+            ),
+            ShapeParam(
+                name="thumb_length",
+                unit="m",
+                low=0.05,
+                high=0.07,
+                vmin=0.02,
+                vmax=0.12,
+                doc="thumb (lower edge) length",
+            ),
+            ShapeParam(
+                name="thumb_width",
+                unit="m",
+                low=0.020,
+                high=0.026,
+                vmin=0.01,
+                vmax=0.05,
+                doc="flat thumb width",
+            ),
+            ShapeParam(
+                name="thumb_angle",
+                unit="deg",
+                low=35.0,
+                high=55.0,
+                vmin=20.0,
+                vmax=80.0,
+                doc="thumb axis from +y",
+            ),
+            ShapeParam(
+                name="thumb_offset",
+                unit="m",
+                low=0.065,
+                high=0.085,
+                vmin=0.02,
+                vmax=0.2,
+                doc="knuckle line to the thumb's lower root",
+            ),
+        ),
+        openings=("wrist",),
+        default_resolution=0.006,
+        size_axis=1,
+        size_range=(0.22, 0.28),
+        description="five-finger glove, thumb on +x; wrist at -y, fingers at +y",
+        build=outlines.glove,
     )
 )
 
