@@ -5,19 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from taichi_garment.geometry.sheet import grid_cloth
 
-def grid_cloth(n: int, size: float, origin=(0.0, 0.0, 0.0)):
-    """n x n sheet of side ``size`` m in the x-y plane: vertices (n*n,3) m, triangles."""
-    s = np.linspace(0.0, size, n)
-    a, b = np.meshgrid(s, s, indexing="ij")
-    v = np.stack([a.ravel(), b.ravel(), np.zeros(n * n)], 1) + np.asarray(origin, float)
-    idx = np.arange(n * n).reshape(n, n)
-    q00, q10, q11, q01 = (idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:])
-    f = np.concatenate(
-        [np.stack([q00.ravel(), q10.ravel(), q11.ravel()], 1),
-         np.stack([q00.ravel(), q11.ravel(), q01.ravel()], 1)]
-    )  # fmt: skip
-    return v, f
+__all__ = ["grid_cloth", "stack_metrics"]
 
 
 def stack_metrics(sheets: list[np.ndarray], xy_radius: float) -> tuple[float, bool]:
