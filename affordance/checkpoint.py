@@ -6,7 +6,12 @@ A checkpoint is one ``torch.save`` file holding only plain data (so that
     {"format": "taichi-garment-affordance", "format_version": 1,
      "module": "retrieval" | "pick" | "place", "config": <ScoreConfig.to_dict()>,
      "state_dict": {...}, "step": int, "epoch": int, "optimizer": <state_dict> | None,
-     "data_summary": {...}, "metrics": {...}, "extra": {...}, "torch_version": str}
+     "data_summary": {...}, "metrics": {...}, "extra": {...}, "torch_version": str,
+     "calibration": <HighThreshold.to_dict()> | None}
+
+``calibration`` (a retrieval model's calibrated ``P_high`` threshold, see
+:func:`~.modules.calibrate_high_threshold`) is optional: checkpoints written before it load
+as uncalibrated, and ``load_checkpoint`` sets it as the model's ``calibration``.
 
 Writes are atomic (temp file in the same directory, fsync, ``os.replace``): a crash leaves the
 previous checkpoint intact. Every load failure is a :class:`CheckpointError` whose message is
@@ -26,7 +31,14 @@ import torch
 
 from taichi_garment.atomic import atomic_write
 
-from .modules import AffordanceModel, ModuleKind, ScoreConfig, build_model, config_from_dict
+from .modules import (
+    AffordanceModel,
+    HighThreshold,
+    ModuleKind,
+    ScoreConfig,
+    build_model,
+    config_from_dict,
+)
 
 __all__ = ["CheckpointError", "CheckpointMeta", "save_checkpoint", "load_checkpoint", "FORMAT"]
 
@@ -51,6 +63,7 @@ class CheckpointMeta:
     metrics: dict
     extra: dict
     torch_version: str
+    calibration: HighThreshold | None = None
 
 
 def _fail(path: os.PathLike | str, problem: str) -> CheckpointError:
@@ -87,11 +100,15 @@ def save_checkpoint(
     metrics: Mapping | None = None,
     *,
     extra: Mapping | None = None,
+    calibration: HighThreshold | None = None,
 ) -> pathlib.Path:
     """Write ``model`` (of ``config``) atomically to ``path``; returns the path.
 
     ``extra`` is free-form plain data (the trainer stores its TrainConfig and history there).
+    ``calibration``: the retrieval model's calibrated threshold (default: the model's own
+    ``calibration``, if any).
     """
+    calibration = calibration if calibration is not None else model.calibration
     path = pathlib.Path(path)
     if type(config) is not type(model.config) or config != model.config:
         raise ValueError(f"config does not match the model ({type(model).__name__})")
@@ -108,6 +125,8 @@ def save_checkpoint(
         "metrics": _plain(dict(metrics or {}), "metrics"),
         "extra": _plain(dict(extra or {}), "extra"),
         "torch_version": str(torch.__version__),  # TorchVersion is not weights-only loadable
+        "calibration": None if calibration is None else _plain(calibration.to_dict(),
+                                                               "calibration"),
     }
     atomic_write(path, lambda f: torch.save(payload, f))
     return path
@@ -182,6 +201,13 @@ def load_checkpoint(
     except (RuntimeError, KeyError, TypeError) as e:
         raise _fail(path, f"weights do not fit the stored config ({e})") from None
     model.to(map_location).eval()
+    calibration = None
+    if ckpt.get("calibration") is not None:
+        try:
+            calibration = HighThreshold.from_dict(ckpt["calibration"])
+        except (TypeError, ValueError) as e:
+            raise _fail(path, f"invalid stored calibration ({e})") from None
+    model.calibration = calibration
     meta = CheckpointMeta(
         path=str(path),
         kind=stored_kind,
@@ -193,5 +219,6 @@ def load_checkpoint(
         metrics=dict(ckpt.get("metrics") or {}),
         extra=dict(ckpt.get("extra") or {}),
         torch_version=str(ckpt.get("torch_version", "")),
+        calibration=calibration,
     )
     return model, meta

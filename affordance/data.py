@@ -42,6 +42,12 @@ label is the margin rule on the retrieval affordance before/after, which needs a
 retrieval model, so a collector usually writes ``label = 255`` and ``p_high_before`` /
 ``p_high_after`` f4 (M,) as NaN; the trainer labels them with a retrieval checkpoint.
 
+Where an adaptation sample's place came from is the manifest's ``meta["place_source"]``
+(:class:`PlaceSource`): ``"random"`` (the random strategy's first pass; the default of a
+manifest without it) or ``"place_module"`` (the second pass, the place module's best place
+for a random pick: the data of the paper's pick label). A failed pick-and-place keeps its
+judge's reason (``"adaptation_out_of_pile"``, ...), which makes its label 0.
+
 Writers: :class:`ShardWriter` (atomic shards and manifest, resumable). Reader:
 :class:`ShardDataset` (split by pile, so the same pile never lands in train and val).
 CLI: ``python -m affordance.dataset stats DIR``.
@@ -84,6 +90,8 @@ __all__ = [
     "read_manifest",
     "dataset_stats",
     "pile_in_val",
+    "PlaceSource",
+    "place_sources",
     "main",
 ]
 
@@ -106,6 +114,13 @@ class SampleKind(enum.Enum):
     def for_module(cls, kind: ModuleKind) -> SampleKind:
         # The pick and the place module learn from the same pick-and-place outcomes.
         return cls.RETRIEVAL if kind is ModuleKind.RETRIEVAL else cls.ADAPTATION
+
+
+class PlaceSource(enum.Enum):
+    """Where the place points of an adaptation dataset came from."""
+
+    RANDOM = "random"  # the random strategy (first pass)
+    PLACE_MODULE = "place_module"  # the place module's argmax for the pick (second pass)
 
 
 class Split(enum.Enum):
@@ -521,6 +536,19 @@ def _load_dirs(
         else:
             out[key] = np.concatenate(arrs)
     return out, kinds.pop(), max(npts)
+
+
+def place_sources(root: os.PathLike | str) -> set[PlaceSource]:
+    """The place sources of the adaptation datasets under ``root`` (a manifest without
+    ``meta["place_source"]`` is random-strategy data)."""
+    out = set()
+    for d in _dataset_dirs(pathlib.Path(root)):
+        source = read_manifest(d).get("meta", {}).get("place_source", PlaceSource.RANDOM.value)
+        try:
+            out.add(PlaceSource(source))
+        except ValueError:
+            raise DataError(f"{d}: unknown place_source {source!r}") from None
+    return out
 
 
 # --------------------------------------------------------------------------- split

@@ -13,8 +13,15 @@ BCE on the sigmoid, without its log(0) overflow). :class:`ModuleKind` names a mo
 :func:`build_model` and :func:`config_from_dict` are the registry.
 
 :class:`MarginRule` is the paper's label for an adaptation (pick-and-place): with
-``P_high`` the fraction of points whose retrieval affordance is above 0.9, the action is a
-success when ``P_high`` after minus before exceeds 0.1, or ``P_high`` after exceeds 0.5.
+``P_high`` the fraction of points whose retrieval affordance is above a threshold (the
+paper's 0.9), the action is a success when ``P_high`` after minus before exceeds 0.1, or
+``P_high`` after exceeds 0.5.
+
+:func:`calibrate_high_threshold` replaces the fixed 0.9 by the score above which held-out
+retrievals succeed with the paper's 90 % precision (:class:`HighThreshold`): the trainer
+stores it in the retrieval checkpoint, and the policy and the margin rule use it (the
+model's ``calibration``); a model whose scores never pass 0.9 otherwise has ``P_high = 0``
+everywhere.
 """
 
 from __future__ import annotations
@@ -41,6 +48,9 @@ __all__ = [
     "PickAffordance",
     "PlaceAffordance",
     "MarginRule",
+    "HighThreshold",
+    "PAPER_HIGH_THRESHOLD",
+    "calibrate_high_threshold",
     "build_model",
     "config_class",
     "config_from_dict",
@@ -157,17 +167,89 @@ def _pick_indices(points: Tensor, pick: Tensor) -> Tensor:
     return idx
 
 
-def high_affordance_ratio(scores: Tensor, threshold: float = 0.9) -> Tensor:
+# The paper's "high" retrieval score: P_high is the fraction of points above it.
+PAPER_HIGH_THRESHOLD = 0.9
+
+
+def high_affordance_ratio(scores: Tensor, threshold: float = PAPER_HIGH_THRESHOLD) -> Tensor:
     """``P_high``: the fraction ``(B,)`` of points whose score exceeds ``threshold``."""
     return (scores > threshold).float().mean(-1)
 
 
 @dataclasses.dataclass(frozen=True)
+class HighThreshold:
+    """A retrieval model's calibrated "high" score.
+
+    Attributes:
+        threshold: the lowest score above which held-out retrievals succeeded with at least
+            ``precision``; None when no score did (the policy then uses the paper's 0.9).
+        precision: the precision asked for (the paper's 0.9).
+        achieved: the held-out precision above ``threshold`` (None with it).
+        support: held-out samples above ``threshold``.
+        num_samples: held-out samples it was calibrated on.
+    """
+
+    threshold: float | None
+    precision: float
+    achieved: float | None
+    support: int
+    num_samples: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> HighThreshold:
+        return cls(**{f.name: d.get(f.name) for f in dataclasses.fields(cls)})
+
+    @property
+    def high_threshold(self) -> float:
+        """The threshold to use: the calibrated one, else the paper's."""
+        return PAPER_HIGH_THRESHOLD if self.threshold is None else float(self.threshold)
+
+
+def calibrate_high_threshold(scores, labels, *, precision: float = 0.9,
+                             min_support: int = 5) -> HighThreshold:
+    """The lowest threshold ``t`` such that the retrievals scored above ``t`` succeeded with
+    at least ``precision`` and there are at least ``min_support`` of them (fewer would be
+    luck). ``scores`` (M,) in [0, 1] and ``labels`` (M,) 0/1 are held-out retrievals.
+
+    Candidate thresholds lie halfway between consecutive distinct scores, so "above t" is
+    exactly the set of samples at or above the next higher score."""
+    import numpy as np
+
+    if not 0.0 < precision < 1.0:
+        raise ValueError(f"precision must be in (0, 1), got {precision}")
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel().astype(bool)
+    if s.shape != y.shape:
+        raise ValueError(f"scores {s.shape} and labels {y.shape} differ")
+    none = HighThreshold(None, precision, None, 0, len(s))
+    if len(s) == 0:
+        return none
+    values = np.unique(s)[::-1]  # distinct scores, highest first
+    order = np.argsort(-s, kind="mergesort")
+    sorted_s, sorted_y = s[order], y[order]
+    # Samples at or above each distinct value, and the successes among them.
+    count = np.searchsorted(-sorted_s, -values, side="right")
+    hits = np.cumsum(sorted_y)[count - 1]
+    prec = hits / count
+    ok = np.flatnonzero((prec >= precision) & (count >= min_support))
+    if len(ok) == 0:
+        return none
+    k = int(ok[-1])  # the lowest value that still qualifies
+    below = values[k + 1] if k + 1 < len(values) else max(0.0, values[k] - 1e-6)
+    return HighThreshold(float((values[k] + below) / 2), precision, float(prec[k]),
+                         int(count[k]), len(s))
+
+
+@dataclasses.dataclass(frozen=True)
 class MarginRule:
     """The adaptation label: 1 when ``P_high`` gains more than ``min_gain`` or ends above
-    ``min_after`` (the original code's 0.1 and 0.5), ``P_high`` at ``high_threshold``."""
+    ``min_after`` (the original code's 0.1 and 0.5), ``P_high`` at ``high_threshold``
+    (the paper's 0.9, or the retrieval model's calibrated threshold)."""
 
-    high_threshold: float = 0.9
+    high_threshold: float = PAPER_HIGH_THRESHOLD
     min_gain: float = 0.1
     min_after: float = 0.5
 
@@ -202,9 +284,13 @@ class _Head(nn.Module):
 
 
 class AffordanceModel(nn.Module):
-    """Base: ``logits(points, pick=None) -> (B, N)``; ``forward`` is its sigmoid."""
+    """Base: ``logits(points, pick=None) -> (B, N)``; ``forward`` is its sigmoid.
+
+    ``calibration``: the retrieval model's :class:`HighThreshold` (set by the trainer and
+    by ``load_checkpoint``), None when uncalibrated."""
 
     kind: ClassVar[ModuleKind]
+    calibration: HighThreshold | None = None
 
     def __init__(self, config: ScoreConfig) -> None:
         super().__init__()

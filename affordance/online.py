@@ -5,6 +5,11 @@ piles in the simulator; every executed retrieval becomes a labelled sample and t
 go into a hard-example buffer. Training batches then mix ``failures_per_batch`` samples from
 the buffer with ``offline_per_batch`` offline samples (64 + 64 in the paper), so the model
 keeps what the random-strategy data taught it while fixing where it is confidently wrong.
+
+The ``P_high`` threshold (:func:`~.modules.calibrate_high_threshold`) moves as the model
+does: with a ``calibration_set`` (held-out piles) it is recalibrated after every round;
+without one the checkpoint keeps the offline calibration, which then describes the model
+before the online stage.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .modules import ModuleKind
+from .modules import ModuleKind, calibrate_high_threshold
 
 ONLINE_SEED_BASE = 2_000_000  # online piles never reuse offline (collect) or eval seeds
 
@@ -113,10 +118,14 @@ def online_train(
     weight_decay: float = 1e-4,
     env=None,
     progress: Callable[[str], None] | None = None,
+    calibration_set: Dataset | None = None,
+    calibration_precision: float = 0.9,
 ) -> OnlineResult:
     """Fine-tune the retrieval checkpoint at ``model_path`` online; write ``out/online.pt``.
 
-    ``offline`` yields dicts with ``points``, ``index``, ``label`` (a ShardDataset).
+    ``offline`` yields dicts with ``points``, ``index``, ``label`` (a ShardDataset);
+    ``calibration_set`` (held-out retrievals, same items) recalibrates ``P_high``'s
+    threshold after each round.
     """
     from scenes.env import GarmentPileEnv
 
@@ -161,22 +170,30 @@ def online_train(
             opt.step()
             step += 1
             losses.append(loss.item())
+        if calibration_set is not None and len(calibration_set):
+            from .train import held_out_scores
+
+            scores, labels, _ = held_out_scores(model, calibration_set, 64,
+                                                torch.device("cpu"))
+            model.calibration = calibrate_high_threshold(scores, labels,
+                                                         precision=calibration_precision)
         row = {
             "round": r + 1, "step": step, "retrievals": len(executed),
             "success_rate": float(np.mean(executed)) if executed else float("nan"),
             "retrieved_per_episode": float(np.mean([e["retrieved"] for e in episodes])),
             "buffer": len(buffer), "loss": float(np.mean(losses)) if losses else float("nan"),
+            "high_threshold": None if model.calibration is None else model.calibration.threshold,
         }  # fmt: skip
         history.append(row)
         save_checkpoint(
             path,
             model,
             model.config,
-            step,
-            meta.epoch,
-            opt.state_dict(),
-            {"online": dataclasses.asdict(cfg)},
-            row,
+            step=step,
+            epoch=meta.epoch,
+            optimizer_state=opt.state_dict(),
+            data_summary={"online": dataclasses.asdict(cfg)},
+            metrics=row,
             extra={"online_history": history},
         )
         if progress:

@@ -10,7 +10,9 @@ to reorganise the pile)::
 Policies (the registry names of :func:`make_policy`):
 
 * ``full``: :class:`AffordancePolicy`, the paper's rule: while ``P_high`` (the fraction of
-  points whose retrieval affordance exceeds 0.9) is below 0.1 and fewer than 3 adaptation
+  points whose retrieval affordance exceeds the high threshold: the retrieval model's
+  calibrated one, see :func:`~.modules.calibrate_high_threshold`, or the paper's 0.9 when
+  it has none or ``p_high_threshold=0.9`` is asked for) is below 0.1 and fewer than 3 adaptation
   rounds ran since the last retrieval, pick at the argmax of ``A_pick`` and place at the
   argmax of ``A_place`` for that pick; then retrieve at the argmax of ``A_retrieve``.
   ``rounds-0`` .. ``rounds-3`` cap the rounds at 0..3 (``rounds-3`` is ``full``).
@@ -22,8 +24,8 @@ Policies (the registry names of :func:`make_policy`):
   adaptation (the ``no-adaptation`` class on the offline retrieval checkpoint).
 * baselines: ``random`` (a random cloud point), ``heuristic`` (the highest point on the sofa
   and in the basket; in the washer the point nearest the door, smallest x, towards the
-  camera), ``support`` (ground-truth segmentation and support relation: a garment nothing
-  rests on, grasped at its centre).
+  camera), ``support`` (ground-truth segmentation and support relation,
+  :func:`scenes.judge.support_relation`: a garment nothing rests on, grasped at its centre).
 
 Randomness is explicit: every random choice draws from the ``numpy.random.Generator`` given
 to the constructor or to :meth:`Policy.reset`, never from global state.
@@ -41,9 +43,9 @@ import numpy as np
 import torch
 
 from scenes.config import FixtureKind, SceneConfig
-from scenes.env import ActionKind
+from scenes.judge import ActionKind, support_relation
 
-from .modules import AffordanceModel, ModuleKind, high_affordance_ratio
+from .modules import PAPER_HIGH_THRESHOLD, AffordanceModel, ModuleKind, high_affordance_ratio
 
 __all__ = [
     "ActionKind",
@@ -59,7 +61,7 @@ __all__ = [
     "HeuristicRule",
     "HeuristicPolicy",
     "SupportRelationPolicy",
-    "support_relation_from_positions",
+    "support_relation",
     "choose_free_garment",
     "PolicySpec",
     "POLICY_SPECS",
@@ -186,7 +188,8 @@ class PointSource(enum.Enum):
 @dataclasses.dataclass(frozen=True)
 class AffordanceMaps:
     """Per-point scores (N,) over one cloud; ``pick``/``place`` None where not computed.
-    ``place`` is the place map for the pick at ``pick_index``."""
+    ``place`` is the place map for the pick at ``pick_index``; ``high_threshold`` is the
+    score above which a retrieval point counts as high."""
 
     points: np.ndarray
     retrieval: np.ndarray
@@ -194,10 +197,12 @@ class AffordanceMaps:
     place: np.ndarray | None = None
     pick_index: int | None = None
     place_index: int | None = None
+    high_threshold: float = PAPER_HIGH_THRESHOLD
 
     @property
     def p_high(self) -> float:
-        return float(high_affordance_ratio(torch.from_numpy(self.retrieval)).item())
+        return float(high_affordance_ratio(torch.from_numpy(self.retrieval),
+                                           self.high_threshold).item())
 
 
 def _check_module(model: AffordanceModel | None, kind: ModuleKind, who: str,
@@ -218,7 +223,9 @@ class AffordancePolicy:
     Args:
         retrieval, pick, place: the modules (put in eval mode here). ``pick``/``place`` may
             be None where the matching source is RANDOM or ``max_rounds`` is 0.
-        p_high_threshold: a point is "high" when its retrieval score exceeds this.
+        p_high_threshold: a point is "high" when its retrieval score exceeds this; None:
+            the retrieval model's calibrated threshold (``retrieval.calibration``), or the
+            paper's 0.9 when it has none.
         p_high_fraction: adapt while ``P_high`` is below this.
         max_rounds: adaptation rounds allowed per retrieval decision (0: never adapt).
         trigger: the paper's ``P_HIGH`` rule, or ``ALWAYS`` (fixed rounds).
@@ -232,7 +239,7 @@ class AffordancePolicy:
         pick: AffordanceModel | None = None,
         place: AffordanceModel | None = None,
         *,
-        p_high_threshold: float = 0.9,
+        p_high_threshold: float | None = None,
         p_high_fraction: float = 0.1,
         max_rounds: int = 3,
         trigger: AdaptationTrigger = AdaptationTrigger.P_HIGH,
@@ -242,6 +249,12 @@ class AffordancePolicy:
         name: str = "affordance",
     ) -> None:
         self.name = name
+        if p_high_threshold is None:
+            cal = getattr(retrieval, "calibration", None)
+            self.threshold_source = "calibrated" if cal and cal.threshold is not None else "paper"
+            p_high_threshold = PAPER_HIGH_THRESHOLD if cal is None else cal.high_threshold
+        else:
+            self.threshold_source = "given"
         if not 0.0 < p_high_threshold < 1.0:
             raise PolicyError(f"p_high_threshold must be in (0, 1), got {p_high_threshold}")
         if not 0.0 <= p_high_fraction <= 1.0:
@@ -306,7 +319,8 @@ class AffordancePolicy:
         if self.place is not None and pick_index is not None:
             place = self._scores(self.place, t, pick_index)
             place_index = int(np.argmax(place))
-        return AffordanceMaps(pts, retrieval, pick, place, pick_index, place_index)
+        return AffordanceMaps(pts, retrieval, pick, place, pick_index, place_index,
+                              self.p_high_threshold)
 
     # Decision ---------------------------------------------------------------------------
     def should_adapt(self, p_high: float) -> bool:
@@ -334,11 +348,11 @@ class AffordancePolicy:
                 place_scores, place_index = None, int(self._rng.integers(len(pts)))
             self.rounds += 1
             self.last_maps = AffordanceMaps(pts, retrieval, pick_scores, place_scores,
-                                            pick_index, place_index)
+                                            pick_index, place_index, self.p_high_threshold)
             return Action.pick_place(pts[pick_index], pts[place_index], p_high=p_high,
                                      rounds=self.rounds)
         rounds, self.rounds = self.rounds, 0  # the count is per retrieval decision
-        self.last_maps = AffordanceMaps(pts, retrieval)
+        self.last_maps = AffordanceMaps(pts, retrieval, high_threshold=self.p_high_threshold)
         return Action.retrieve(pts[int(np.argmax(retrieval))], p_high=p_high, rounds=rounds)
 
 
@@ -387,35 +401,6 @@ class HeuristicPolicy:
         return Action.retrieve(pts[int(i)])
 
 
-def support_relation_from_positions(positions: Mapping[int, np.ndarray], *,
-                                    radius: float = 0.02, gap: float = 0.03,
-                                    min_contacts: int = 10) -> dict[int, set[int]]:
-    """Garment ``a`` -> the garments resting on it: ``b`` rests on ``a`` when at least
-    ``min_contacts`` particles of ``b`` lie less than ``gap`` m above a particle of ``a``
-    within ``radius`` m horizontally (the rule of ``GarmentPileEnv.support_relation``, for
-    environments without it)."""
-    from scipy.spatial import cKDTree
-
-    ids = sorted(int(g) for g in positions)
-    pos = {g: np.asarray(positions[g], dtype=np.float64).reshape(-1, 3) for g in ids}
-    out: dict[int, set[int]] = {g: set() for g in ids}
-    for a in ids:
-        if len(pos[a]) == 0:
-            continue
-        tree = cKDTree(pos[a][:, :2])
-        for b in ids:
-            if a == b or len(pos[b]) == 0:
-                continue
-            hits = 0
-            for k, nbrs in enumerate(tree.query_ball_point(pos[b][:, :2], radius)):
-                if nbrs:
-                    dz = pos[b][k, 2] - pos[a][nbrs, 2]
-                    hits += int(np.any((dz > 0) & (dz < gap)))
-            if hits >= min_contacts:
-                out[a].add(b)
-    return out
-
-
 def choose_free_garment(relation: Mapping[int, set[int]], garment_ids: np.ndarray) -> int:
     """The visible garment that nothing rests on; ties (and the no-free-garment case, when
     support is cyclic or every garment is covered) go to fewest garments on top, then most
@@ -437,7 +422,8 @@ class SupportRelationPolicy:
     centre (the cloud point of that garment nearest the centroid of its visible points).
 
     ``relation``: a callable returning garment -> garments resting on it; :meth:`bind` sets
-    it from the environment (its ``support_relation()``, else computed from its particles).
+    it to the environment's ``support_relation`` (the one rule,
+    :func:`scenes.judge.support_relation`, with the scene's parameters).
     """
 
     def __init__(self, relation: Callable[[], Mapping[int, set[int]]] | None = None,
@@ -446,11 +432,9 @@ class SupportRelationPolicy:
         self._relation = relation
 
     def bind(self, env) -> None:
-        if hasattr(env, "support_relation"):
-            self._relation = env.support_relation
-        else:
-            self._relation = lambda: support_relation_from_positions(
-                {g: env.garment_positions(g) for g in env.garments_left_ids})
+        if not callable(getattr(env, "support_relation", None)):
+            raise PolicyError(f"{self.name} needs an environment with support_relation()")
+        self._relation = env.support_relation
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         pass
@@ -498,8 +482,9 @@ _R, _PK, _PL = ModuleKind.RETRIEVAL, ModuleKind.PICK, ModuleKind.PLACE
 
 
 def _affordance(**kw):
-    def build(*, retrieval, pick, place, rng, fixture, name):
-        return AffordancePolicy(retrieval, pick, place, rng=rng, name=name, **kw)
+    def build(*, retrieval, pick, place, rng, fixture, name, p_high_threshold=None):
+        return AffordancePolicy(retrieval, pick, place, rng=rng, name=name,
+                                p_high_threshold=p_high_threshold, **kw)
     return build
 
 
@@ -587,11 +572,13 @@ def make_policy(
     retrieval: AffordanceModel | os.PathLike | str | None = None,
     pick: AffordanceModel | os.PathLike | str | None = None,
     place: AffordanceModel | os.PathLike | str | None = None,
+    p_high_threshold: float | None = None,
 ) -> Any:
     """The policy registered as ``name``. Learned modules are models or checkpoint paths;
     those a policy does not use are ignored, those it needs and lacks are one error line.
     ``scene`` (a name, config or fixture) is needed by ``heuristic``; ``rng`` by the random
-    ones."""
+    ones. ``p_high_threshold`` (learned policies): None, the retrieval checkpoint's
+    calibrated threshold; 0.9, the paper's."""
     spec = policy_spec(name)
     given = {_R: retrieval, _PK: pick, _PL: place}
     missing = [k.value for k in spec.modules if given[k] is None]
@@ -605,8 +592,9 @@ def make_policy(
     fixture = _fixture(scene)
     if spec.name == "heuristic" and fixture is None:
         raise PolicyError("policy 'heuristic' needs scene= (its rule depends on the fixture)")
+    extra = {"p_high_threshold": p_high_threshold} if spec.learned else {}
     return spec.build(retrieval=models[_R], pick=models[_PK], place=models[_PL], rng=rng,
-                      fixture=fixture, name=spec.name)
+                      fixture=fixture, name=spec.name, **extra)
 
 
 def required_modules(

@@ -7,7 +7,20 @@ CLI::
 
 Supervision: retrieval, the score at ``action_index``; pick, the score at ``pick_index``;
 place, the score at ``place_index`` given ``pick_index``. Adaptation data without labels is
-labelled with ``--retrieval-checkpoint`` by the margin rule (:class:`~.modules.MarginRule`).
+labelled with ``--retrieval-checkpoint`` by the margin rule (:class:`~.modules.MarginRule`)
+at that model's calibrated ``P_high`` threshold (``--paper-threshold``: the paper's 0.9); a
+pick-and-place that the judge failed (its garment thrown out of the pile or on the floor,
+another dragged out) is labelled 0 whatever the margin says.
+
+Pick labels are the paper's: the pick executed with the place module's best place point
+(``affordance.collect --place-checkpoint``, a second collection pass once a place module
+exists). Training the pick module on random-place data (the first pass) needs
+``--random-place-pick``: it labels a pick by a random place's gain, which is not the
+paper's label and is not measured to help.
+
+Retrieval training calibrates the ``P_high`` threshold on the held-out piles each epoch
+(:func:`~.modules.calibrate_high_threshold`: the lowest score above which held-out
+retrievals succeed with 90 % precision) and stores it in the checkpoint.
 Defaults follow the paper: Adam lr 8e-4, weight decay 1e-4, batch 128 (place 64), 120 epochs
 for retrieval and 80 for pick/place.
 
@@ -40,13 +53,15 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import DataError, ShardDataset, Split, cloud_batches
+from .data import DataError, PlaceSource, ShardDataset, Split, cloud_batches, place_sources
 from .modules import (
     AffordanceModel,
+    HighThreshold,
     MarginRule,
     ModuleKind,
     ScoreConfig,
     build_model,
+    calibrate_high_threshold,
     config_class,
     high_affordance_ratio,
 )
@@ -65,6 +80,7 @@ __all__ = [
     "binary_metrics",
     "auroc",
     "label_adaptation",
+    "margin_rule_for",
     "main",
 ]
 
@@ -114,6 +130,9 @@ class TrainConfig:
     init_from: str | None = None  # start from these weights (not their optimizer)
     retrieval_checkpoint: str | None = None  # labels adaptation data by the margin rule
     margin: MarginRule = MarginRule()
+    paper_threshold: bool = False  # margin labels at the paper's 0.9, not the calibrated one
+    random_place_pick: bool = False  # allow pick labels from random-place data
+    calibration_precision: float = 0.9  # the retrieval precision that defines "high"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -136,6 +155,9 @@ class TrainConfig:
                              f"{self.weight_decay}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 < self.calibration_precision < 1.0:
+            raise ValueError(f"calibration precision must be in (0, 1), got "
+                             f"{self.calibration_precision}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -276,10 +298,9 @@ def _unique_first(ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
 
 
 @torch.no_grad()
-def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
-             device: torch.device | str = "cpu") -> dict[str, float]:
-    """Held-out loss and :func:`binary_metrics` (model left in eval mode)."""
-    device = torch.device(device)
+def held_out_scores(model: AffordanceModel, dataset: Dataset, batch_size: int,
+                     device: torch.device) -> tuple[np.ndarray, np.ndarray, float]:
+    """Scores and labels of every sample of ``dataset``, and the summed BCE."""
     model.eval()
     scores, labels, loss_sum = [], [], 0.0
     for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
@@ -287,18 +308,29 @@ def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
         loss_sum += F.binary_cross_entropy_with_logits(logit, label, reduction="sum").item()
         scores.append(torch.sigmoid(logit).cpu().numpy())
         labels.append(label.cpu().numpy())
-    n = sum(len(s) for s in scores)
-    if n == 0:
-        return {"loss": float("nan"), **binary_metrics(np.zeros(0), np.zeros(0))}
-    return {"loss": loss_sum / n, **binary_metrics(np.concatenate(scores),
-                                                   np.concatenate(labels))}
+    if not scores:
+        return np.zeros(0), np.zeros(0), 0.0
+    return np.concatenate(scores), np.concatenate(labels), loss_sum
+
+
+def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
+             device: torch.device | str = "cpu") -> dict[str, float]:
+    """Held-out loss and :func:`binary_metrics` (model left in eval mode)."""
+    scores, labels, loss_sum = held_out_scores(model, dataset, batch_size,
+                                                torch.device(device))
+    if len(scores) == 0:
+        return {"loss": float("nan"), **binary_metrics(scores, labels)}
+    return {"loss": loss_sum / len(scores), **binary_metrics(scores, labels)}
 
 
 @torch.no_grad()
 def label_adaptation(dataset: ShardDataset, retrieval: AffordanceModel, rule: MarginRule,
                      batch_size: int = 16, device: torch.device | str = "cpu") -> None:
     """Label every adaptation sample of ``dataset`` by the margin rule on ``P_high`` of the
-    retrieval map before (``points``) and after (``points_after``) the pick-and-place."""
+    retrieval map before (``points``) and after (``points_after``) the pick-and-place; a
+    pick-and-place the judge failed is labelled 0."""
+    from scenes.judge import ADAPTATION_FAILURES
+
     device = torch.device(device)
     retrieval.to(device).eval()
     a = dataset.arrays
@@ -308,7 +340,19 @@ def label_adaptation(dataset: ShardDataset, retrieval: AffordanceModel, rule: Ma
             pts = torch.from_numpy(src[i:i + batch_size]).to(device)
             dst.append(high_affordance_ratio(retrieval(pts), rule.high_threshold).cpu())
     pb, pa = torch.cat(before), torch.cat(after)
-    dataset.set_labels(rule.label(pb, pa).numpy().astype(np.uint8), pb.numpy(), pa.numpy())
+    labels = rule.label(pb, pa).numpy().astype(np.uint8)
+    failed = np.isin(a["reason"], [r.value for r in ADAPTATION_FAILURES])
+    labels[failed] = 0  # thrown out or dragged others: no gain in P_high makes up for it
+    dataset.set_labels(labels, pb.numpy(), pa.numpy())
+
+
+def margin_rule_for(cfg: TrainConfig, retrieval: AffordanceModel) -> MarginRule:
+    """The margin rule at the retrieval model's calibrated threshold (the paper's 0.9 with
+    ``cfg.paper_threshold`` or an uncalibrated model)."""
+    cal = retrieval.calibration
+    if cfg.paper_threshold or cal is None:
+        return cfg.margin
+    return dataclasses.replace(cfg.margin, high_threshold=cal.high_threshold)
 
 
 def _write_csv(path: pathlib.Path, history: Sequence[Mapping[str, float]]) -> None:
@@ -409,14 +453,24 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
             seen += len(label)
             bar.set_postfix(loss=f"{loss.item():.4f}")
         train_time = time.perf_counter() - t0
+        calibration = None
         if val_set is not None and len(val_set):
-            val = evaluate(model, val_set, cfg.batch_size, device)
+            scores, labels, loss_sum_val = held_out_scores(model, val_set, cfg.batch_size,
+                                                            device)
+            val = {"loss": loss_sum_val / len(scores), **binary_metrics(scores, labels)}
+            if cfg.module is ModuleKind.RETRIEVAL:
+                # P_high's threshold from held-out piles: the score above which this
+                # epoch's model retrieves with the asked precision.
+                calibration = calibrate_high_threshold(
+                    scores, labels, precision=cfg.calibration_precision)
         else:
             val = {"loss": float("nan"), **binary_metrics(np.zeros(0), np.zeros(0))}
+        model.calibration = calibration
         row = {"epoch": epoch, "step": step, "train_loss": loss_sum / seen,
                **{f"val_{k}": v for k, v in val.items()}, "lr": opt.param_groups[0]["lr"],
                "epoch_time_s": time.perf_counter() - t0,
-               "train_samples_per_s": seen / train_time}
+               "train_samples_per_s": seen / train_time,
+               "val_high_threshold": _threshold_value(calibration)}
         history.append(row)
         # Best by held-out BCE (a proper score, defined even when a class is missing from a
         # small split); without a held-out split, by training loss.
@@ -425,10 +479,11 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
                  "best_loss": min(best_loss, score)}
         if score < best_loss:
             best_loss = score
-            save_checkpoint(best_path, model, model_cfg, step, epoch, None, summary, row,
-                            extra=extra)
-        save_checkpoint(last_path, model, model_cfg, step, epoch, opt.state_dict(), summary,
-                        row, extra=extra)
+            save_checkpoint(best_path, model, model_cfg, step=step, epoch=epoch,
+                            data_summary=summary, metrics=row, extra=extra)
+        save_checkpoint(last_path, model, model_cfg, step=step, epoch=epoch,
+                        optimizer_state=opt.state_dict(), data_summary=summary, metrics=row,
+                        extra=extra)
         _write_csv(out / "metrics.csv", history)
         _write_curve(out / "curve.png", history, f"{cfg.module.value} affordance")
         done = epoch
@@ -439,11 +494,23 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
                        history, model)
 
 
+def _threshold_value(calibration: HighThreshold | None) -> float:
+    if calibration is None or calibration.threshold is None:
+        return float("nan")
+    return calibration.threshold
+
+
 def train(cfg: TrainConfig) -> TrainResult:
     """Train on the dataset directory ``cfg.data`` (split by pile, see ShardDataset)."""
     if not cfg.data:
         raise TrainError("no --data directory given")
     device = _device(cfg.device)  # fail before loading the data
+    if cfg.module is ModuleKind.PICK and not cfg.random_place_pick:
+        if PlaceSource.RANDOM in place_sources(cfg.data):
+            raise TrainError(
+                f"{cfg.data}: random-place pick-and-places; pick labels need the place "
+                "module's best place (collect --place-checkpoint), or pass "
+                "--random-place-pick to label picks by a random place's gain")
     kw = dict(kind=cfg.module, val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene,
               require_labels=cfg.retrieval_checkpoint is None)
     train_set = ShardDataset(cfg.data, split=Split.TRAIN, **kw)
@@ -452,9 +519,10 @@ def train(cfg: TrainConfig) -> TrainResult:
         if cfg.module is ModuleKind.RETRIEVAL:
             raise TrainError("--retrieval-checkpoint labels pick/place data, not retrieval data")
         retrieval, _ = load_checkpoint(cfg.retrieval_checkpoint, kind=ModuleKind.RETRIEVAL)
+        rule = margin_rule_for(cfg, retrieval)
         for ds in (train_set, val_set):
             if ds is not None and len(ds):
-                label_adaptation(ds, retrieval, cfg.margin, device=device)
+                label_adaptation(ds, retrieval, rule, device=device)
     summary = {"train": train_set.summary(), "val": val_set.summary() if val_set else None}
     return fit(cfg, train_set, val_set, summary)
 
@@ -496,6 +564,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--init-from", help="start from this checkpoint's weights")
     p.add_argument("--retrieval-checkpoint",
                    help="label pick/place data by the margin rule with this retrieval model")
+    p.add_argument("--paper-threshold", action="store_true",
+                   help="margin labels at the paper's fixed P_high threshold 0.9 instead of "
+                        "the retrieval checkpoint's calibrated one")
+    p.add_argument("--random-place-pick", action="store_true",
+                   help="allow training the pick module on random-place data (not the "
+                        "paper's pick label)")
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (0: torch's default; 1 is faster on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -520,7 +594,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay,
             val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
             model_size=a.model_size, init_from=a.init_from,
-            retrieval_checkpoint=a.retrieval_checkpoint, progress=not a.no_progress)
+            retrieval_checkpoint=a.retrieval_checkpoint, paper_threshold=a.paper_threshold,
+            random_place_pick=a.random_place_pick, progress=not a.no_progress)
         if a.online:
             return _main_online(a, cfg)
         result = train(cfg)
@@ -544,8 +619,13 @@ def _main_online(a, cfg: TrainConfig) -> int:
                           garments=a.garments, resolution=a.resolution, seed=a.seed)
     offline = ShardDataset(cfg.data, kind=cfg.module, split=Split.TRAIN,
                            val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
+    held_out = (ShardDataset(cfg.data, kind=cfg.module, split=Split.VAL,
+                             val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
+                if cfg.val_fraction > 0 else None)
     result = online_train(cfg.init_from, offline, online, cfg.out, lr=cfg.lr,
-                          weight_decay=cfg.weight_decay, progress=print)
+                          weight_decay=cfg.weight_decay, progress=print,
+                          calibration_set=held_out,
+                          calibration_precision=cfg.calibration_precision)
     print(f"online: {len(result.history)} rounds, {result.buffer_size} failures buffered: "
           f"{result.checkpoint}")
     return 0

@@ -6,6 +6,7 @@ All on tiny networks and clouds, so the whole file runs in well under a minute o
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -18,6 +19,8 @@ from affordance import pointnet2 as P
 from affordance import train as T
 from affordance.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from affordance.modules import (
+    PAPER_HIGH_THRESHOLD,
+    HighThreshold,
     MarginRule,
     ModuleKind,
     PlaceAffordance,
@@ -25,6 +28,7 @@ from affordance.modules import (
     RetrievalAffordance,
     RetrievalConfig,
     build_model,
+    calibrate_high_threshold,
     config_class,
 )
 
@@ -465,22 +469,98 @@ def test_train_pick_place_with_margin_labels(tmp_path, rng):
     torch.manual_seed(0)
     ret_cfg = RetrievalConfig.tiny()
     ret = save_checkpoint(tmp_path / "ret.pt", RetrievalAffordance(ret_cfg).eval(), ret_cfg, 0, 0)
-    root = tmp_path / "adapt"
+    root = tmp_path / "adapt"  # first pass: random places
     with D.ShardWriter(root, "adaptation", shard_size=8) as w:
         for pile in range(6):
             w.add(_adaptation_sample(rng, pile))
+    picks = tmp_path / "pick"  # second pass: the place module's best place
+    with D.ShardWriter(picks, "adaptation", shard_size=8,
+                       meta={"place_source": "place_module"}) as w:
+        for pile in range(6):
+            w.add(_adaptation_sample(rng, pile))
+    assert D.place_sources(root) == {D.PlaceSource.RANDOM}
+    assert D.place_sources(picks) == {D.PlaceSource.PLACE_MODULE}
     with pytest.raises(D.DataError, match="unlabelled"):
         D.ShardDataset(root, "pick")
-    for kind in (ModuleKind.PICK, ModuleKind.PLACE):
-        cfg = T.TrainConfig(module=kind, data=str(root), out=str(tmp_path / kind.value),
-                            epochs=1, batch_size=4, model_size="tiny", val_fraction=0.3,
-                            retrieval_checkpoint=str(ret), progress=False)
-        res = T.train(cfg)
+
+    def cfg(kind, data, **kw):
+        return T.TrainConfig(module=kind, data=str(data), out=str(tmp_path / kind.value),
+                             epochs=1, batch_size=4, model_size="tiny", val_fraction=0.3,
+                             retrieval_checkpoint=str(ret), progress=False, **kw)
+
+    # The paper's pick label needs the second pass; random-place gains only when asked for.
+    with pytest.raises(T.TrainError, match="--random-place-pick"):
+        T.train(cfg(ModuleKind.PICK, root))
+    for kind, data in ((ModuleKind.PICK, picks), (ModuleKind.PLACE, root)):
+        res = T.train(cfg(kind, data))
         assert res.epoch == 1 and res.last_checkpoint.is_file()
         assert isinstance(res.model, build_model(kind, config_class(kind).tiny()).__class__)
+    res = T.train(dataclasses.replace(cfg(ModuleKind.PICK, root, random_place_pick=True),
+                                      out=str(tmp_path / "random-pick")))
+    assert res.epoch == 1
     # The in-memory path, as an online stage would use it.
     pts = np.stack([_cloud(rng, 96) for _ in range(6)])
     arr = T.ArrayData(pts, np.array([0, 1] * 3), np.arange(6), np.arange(6) + 10)
     res = T.train_arrays(T.TrainConfig(module="place", out=str(tmp_path / "mem"), epochs=1,
                                        batch_size=3, model_size="tiny", progress=False), arr, arr)
     assert len(res.history) == 1 and math.isfinite(res.history[0]["val_loss"])
+
+
+# --------------------------------------------------------------------------- P_high
+
+
+def test_high_threshold_is_the_lowest_with_the_asked_precision():
+    # Successes above 0.55, one failure at 0.5 and failures below: 0.9 precision holds
+    # from the 0.55 sample up; including 0.5 gives 5/6 < 0.9.
+    scores = [0.1, 0.2, 0.3, 0.5, 0.55, 0.6, 0.7, 0.8, 0.85]
+    labels = [0, 0, 0, 0, 1, 1, 1, 1, 1]
+    cal = calibrate_high_threshold(scores, labels, precision=0.9, min_support=3)
+    assert cal.threshold == pytest.approx(0.525) and cal.achieved == 1.0 and cal.support == 5
+    # Too few samples above any qualifying threshold: none (the policy falls back to 0.9).
+    none = calibrate_high_threshold(scores, labels, min_support=6)
+    assert none.threshold is None and none.high_threshold == PAPER_HIGH_THRESHOLD
+    # A model whose scores never reach 0.9 still gets a usable threshold.
+    low = calibrate_high_threshold(np.array(scores) * 0.5, labels, min_support=3)
+    assert low.threshold == pytest.approx(0.2625)
+    assert HighThreshold.from_dict(cal.to_dict()) == cal
+
+
+def test_retrieval_training_stores_a_calibrated_threshold(tmp_path, rng):
+    root = tmp_path / "ret"
+    with D.ShardWriter(root, "retrieval", shard_size=64) as w:
+        for pile in range(8):
+            for _ in range(8):
+                w.add(_retrieval_sample(rng, pile))
+    cfg = T.TrainConfig(module="retrieval", data=str(root), out=str(tmp_path / "run"),
+                        epochs=1, batch_size=16, model_size="tiny", val_fraction=0.4,
+                        progress=False)
+    res = T.train(cfg)
+    val = D.ShardDataset(root, "retrieval", split="val", val_fraction=0.4)
+    scores, labels, _ = T.held_out_scores(res.model, val, 16, torch.device("cpu"))
+    want = calibrate_high_threshold(scores, labels)
+    for path in (res.best_checkpoint, res.last_checkpoint):
+        model, meta = load_checkpoint(path)
+        assert meta.calibration == want and model.calibration == want
+    # The margin rule follows the calibration unless the paper's threshold is asked for.
+    model.calibration = HighThreshold(0.4, 0.9, 1.0, 5, 20)
+    assert T.margin_rule_for(cfg, model).high_threshold == 0.4
+    paper = dataclasses.replace(cfg, paper_threshold=True)
+    assert T.margin_rule_for(paper, model).high_threshold == PAPER_HIGH_THRESHOLD
+
+
+def test_failed_adaptation_is_labelled_zero(tmp_path, rng):
+    # A retrieval model that scores every point 1: P_high after = 1 > 0.5, so the margin
+    # rule says 1 for every sample; the judge's failures must still be 0.
+    class Confident(RetrievalAffordance):
+        def forward(self, points, pick=None):
+            return torch.ones(points.shape[:2])
+
+    root = tmp_path / "adapt"
+    with D.ShardWriter(root, "adaptation", shard_size=8) as w:
+        for pile, reason in enumerate(("", "adaptation_out_of_pile", "nothing_grasped",
+                                       "adaptation_dragged_out")):
+            s = _adaptation_sample(rng, pile)
+            w.add(dataclasses.replace(s, reason=reason))
+    ds = D.ShardDataset(root, "place", split="all", require_labels=False)
+    T.label_adaptation(ds, Confident(RetrievalConfig.tiny()), MarginRule())
+    assert ds.arrays["label"].tolist() == [1, 0, 1, 0]
