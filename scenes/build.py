@@ -2,7 +2,8 @@
 
     python -m scenes.build washer [--seed 0] [--garments 5] [--out DIR] [--usda]
 
-Writes into DIR (default renders/<scene>-<seed>/): scene.usd (or .usda) with the
+Writes into DIR (default renders/<scene>-<seed>/; the files are staged beside it and
+replace an older run's folder only once all are written): scene.usd (or .usda) with the
 fixture, every garment time-sampled over the settling and the scene camera;
 pointcloud.npz; rgb.png, depth.png, pointcloud.png from the scene camera; summary.json.
 """
@@ -140,24 +141,34 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
 
 
 def main(argv=None) -> int:
-    from scenes.cli import check_scene_args, fail, scene_parser
+    from scenes.cli import CliError, check_scene, fail, prepare_output, scene_parser
+    from taichi_garment.validation import int_range
 
     p = scene_parser(
         "python -m scenes.build",
         "Build and settle a garment pile, write USD, point cloud and renders.",
     )
     p.add_argument("--usda", action="store_true", help="write text .usda instead of .usd")
-    p.add_argument("--frames", type=int, default=120, help="max time samples in the USD")
+    p.add_argument(
+        "--frames", type=int_range(2), default=120, help="max time samples in the USD (>= 2)"
+    )
     args = p.parse_args(argv)
-    error, num = check_scene_args(args)
-    if error:
-        return fail(error)
-    if args.frames < 2:
-        return fail("--frames must be >= 2")
+    out = args.out or Path("renders") / f"{args.scene}-{args.seed}"
+    try:
+        check_scene(args)
+        # Created now, so an unwritable --out fails before the minutes of settling.
+        stage = prepare_output(out, marker="summary.json")
+    except CliError as err:
+        return fail(str(err))
+    with stage:
+        return _build(args, stage)
 
+
+def _build(args, stage) -> int:
     from tqdm import tqdm
 
     import taichi_garment as tg
+    from scenes.cli import fail
     from scenes.config import get_scene
     from scenes.pile import PileError, build_pile
     from taichi_garment.solver import SimulationDiverged
@@ -168,7 +179,6 @@ def main(argv=None) -> int:
     except (RuntimeError, ValueError) as err:
         return fail(str(err))
     cfg = get_scene(args.scene)
-    out = args.out or Path("renders") / f"{args.scene}-{args.seed}"
     bar = tqdm(desc=f"building {args.scene} pile", unit="stage", leave=False)
 
     def progress(msg: str) -> None:
@@ -179,7 +189,7 @@ def main(argv=None) -> int:
         pile = build_pile(
             cfg,
             args.seed,
-            num_garments=num,
+            num_garments=args.garments,
             resolution=args.resolution,
             record_every=2,
             progress=progress,
@@ -188,9 +198,10 @@ def main(argv=None) -> int:
         bar.close()
         return fail(str(err))
     bar.close()
-    summary = write_outputs(pile, out, usda=args.usda, max_frames=args.frames)
+    summary = write_outputs(pile, stage.path, usda=args.usda, max_frames=args.frames)
     summary["total_wall_s"] = round(time.perf_counter() - start, 2)
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_text(stage.path / "summary.json", json.dumps(summary, indent=2))
+    out = stage.commit()
     cats = ", ".join(g["category"] for g in summary["garments"])
     print(
         f"{args.scene} seed {args.seed}: {len(summary['garments'])} garments ({cats}), "

@@ -15,40 +15,43 @@ from pathlib import Path
 import numpy as np
 
 
-def _parse_point(text: str) -> np.ndarray:
-    parts = text.split(",")
-    if len(parts) != 3:
-        raise ValueError
-    return np.array([float(p) for p in parts])
-
-
 def main(argv=None) -> int:
-    from scenes.build import write_stage
-    from scenes.cli import check_scene_args, fail, scene_parser
+    from scenes.cli import CliError, check_scene, fail, prepare_output, scene_parser
+    from taichi_garment.validation import point3
 
     p = scene_parser("python -m scenes.retrieve", "Run one retrieval and write USD, PNGs, outcome.")
     how = p.add_mutually_exclusive_group(required=True)
-    how.add_argument("--point", type=str, help="grasp point x,y,z in m (snaps to the pile)")
+    how.add_argument("--point", type=point3, help="grasp point x,y,z in m (snaps to the pile)")
     how.add_argument("--random", action="store_true", help="grasp a random visible point")
     args = p.parse_args(argv)
-    error, num = check_scene_args(args)
-    if error:
-        return fail(error)
-    point = None
-    if args.point is not None:
-        try:
-            point = _parse_point(args.point)
-        except ValueError:
-            return fail(f"--point must be three numbers x,y,z in m, got {args.point!r}")
+    out = args.out or Path("renders") / f"{args.scene}-{args.seed}-retrieve"
+    try:
+        check_scene(args)
+        # Created now, so an unwritable --out fails before the pile is built.
+        stage = prepare_output(out, marker="outcome.json")
+    except CliError as err:
+        return fail(str(err))
+    with stage:
+        return _retrieve(args, stage)
 
+
+def _retrieve(args, stage) -> int:
     import taichi_garment as tg
+    from scenes.build import write_stage
+    from scenes.cli import fail
     from scenes.env import GarmentPileEnv
     from scenes.observe import render_scene
     from scenes.pile import PileError
     from taichi_garment.viz import save_png, shade
 
-    tg.init(args.arch)
-    env = GarmentPileEnv(args.scene, seed=args.seed, garments=num, resolution=args.resolution)
+    try:
+        tg.init(args.arch)
+    except (RuntimeError, ValueError) as err:
+        return fail(str(err))
+    point = args.point
+    env = GarmentPileEnv(
+        args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution
+    )
     try:
         obs = env.reset()
     except PileError as err:
@@ -60,9 +63,7 @@ def main(argv=None) -> int:
     start_x = pile.state.positions()
     env.record_every = 2
     outcome = env.retrieve(point)
-    out = args.out or Path("renders") / f"{args.scene}-{args.seed}-retrieve"
-    out.mkdir(parents=True, exist_ok=True)
-
+    out = stage.path
     frames = [(0.0, start_x)] + env.frames
     write_stage(
         out / "motion.usd", pile, [x for _, x in frames], [t for t, _ in frames], env.camera
@@ -84,6 +85,7 @@ def main(argv=None) -> int:
         wall_time_s=round(outcome.wall_time, 2),
     )
     (out / "outcome.json").write_text(json.dumps(record, indent=2))
+    out = stage.commit()
     target = "-" if outcome.target is None else pile.garments[outcome.target].name
     print(
         f"{args.scene} seed {args.seed}: {outcome.reason.value} (target {target}, "

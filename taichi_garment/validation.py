@@ -9,13 +9,12 @@ stage every output folder so that a failed run leaves nothing half-written.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
 import pathlib
 import shutil
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -68,104 +67,190 @@ def fail(message: str) -> int:
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` whose errors are one line on stderr (no usage block),
-    exit status :data:`EXIT_USAGE`; ``--help`` still prints the full usage."""
+    """``argparse.ArgumentParser`` whose errors are one line on stderr (no usage block) with
+    exit status :data:`EXIT_USAGE`; ``--help`` still prints the full usage.
+
+    argparse says ``argument --seed: must be ...``; this prints ``error: --seed must be ...``
+    so that type checks (:func:`int_range` etc.) and later checks read alike.
+    """
 
     def error(self, message: str):
-        self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")
+        flag, sep, rest = message.partition(": ")
+        if sep and flag.startswith("argument "):
+            flag = flag[len("argument ") :]
+            message = f"{flag} {rest}" if rest.startswith("must") else f"{flag}: {rest}"
+        self.exit(EXIT_USAGE, f"error: {message}\n")
 
 
-def check_output_dir(path: os.PathLike | str, *, flag: str = "--out",
-                     marker: str | None = None) -> pathlib.Path:
-    """Refuse an output folder that cannot hold a fresh run, before any work starts.
+def int_range(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    """argparse ``type=``: an int with ``lo <= value (<= hi)``."""
+    accepted = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
 
-    The folder is replaced as a whole at the end of a run (:func:`staged_output_dir`), so
-    it must not be an existing file, and an existing non-empty folder must look like an
-    older run of the same command (it holds ``marker``): a typo such as ``--out .`` must
-    not wipe unrelated files. Writability is tested by :func:`staged_output_dir` itself,
-    which creates its staging folder beside the target.
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < lo or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"must be {accepted}, got {text!r}")
+        return value
+
+    return parse
+
+
+def float_range(lo: float, hi: float, unit: str) -> Callable[[str], float]:
+    """argparse ``type=``: a finite float in ``[lo, hi]`` (``unit`` for the message)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not lo <= value <= hi:  # also refuses nan
+            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}] {unit}, got {text!r}")
+        return value
+
+    return parse
+
+
+def positive_float(unit: str) -> Callable[[str], float]:
+    """argparse ``type=``: a finite float > 0 (``unit`` for the message)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            accepted = f"a finite number > 0 {unit}".rstrip()
+            raise argparse.ArgumentTypeError(f"must be {accepted}, got {text!r}")
+        return value
+
+    return parse
+
+
+def point3(text: str) -> np.ndarray:
+    """argparse ``type=``: ``"x,y,z"`` (m) as a finite float64 (3,) array."""
+    parts = text.split(",")
+    try:
+        point = np.array([float(p) for p in parts]) if len(parts) == 3 else None
+    except ValueError:
+        point = None
+    if point is None:
+        raise argparse.ArgumentTypeError(f"must be three numbers x,y,z in m, got {text!r}")
+    if not np.all(np.isfinite(point)):
+        raise argparse.ArgumentTypeError(f"must be three finite numbers x,y,z in m, got {text!r}")
+    return point
+
+
+def add_arch_argument(parser: argparse.ArgumentParser) -> None:
+    """``--arch``, the same for every command line: default and choices from
+    :class:`taichi_garment.runtime.Arch` (the default is ``init``'s own)."""
+    import inspect
+
+    from taichi_garment.runtime import Arch, init
+
+    default = inspect.signature(init).parameters["arch"].default
+    parser.add_argument(
+        "--arch",
+        default=Arch(default).value,
+        choices=[a.value for a in Arch],
+        help=f"Taichi backend (default {Arch(default).value}: a GPU if found, else the CPU)",
+    )
+
+
+def check_output_dir(path: os.PathLike | str, *, marker: str, flag: str = "--out") -> pathlib.Path:
+    """Refuse an output folder that cannot take a fresh run, before any work starts.
+
+    A run replaces the folder as a whole (:class:`OutputStage`), so it must not be an
+    existing file, and an existing non-empty folder must be an older run of the same
+    command (it holds ``marker``, e.g. ``summary.json``): a slip such as ``--out .`` must
+    not wipe unrelated files. Writability is tested by creating the :class:`OutputStage`.
 
     Raises:
-        CliError: with a one-line message naming ``flag``.
+        CliError: one line naming ``flag``.
     """
     out = pathlib.Path(path)
     if out.exists() and not out.is_dir():
         raise CliError(f"{flag} {out} is an existing file; give a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if marker is None or not (out / marker).is_file():
-            raise CliError(
-                f"{flag} {out} is a non-empty folder that is not an output of this command"
-                f" (no {marker}); give a new or empty folder"
-                if marker else f"{flag} {out} is a non-empty folder; give a new or empty folder"
-            )
+    ancestor = out.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise CliError(f"{flag} {out}: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise CliError(f"{flag} {out}: no permission to write in {ancestor}")
+    if out.is_dir() and any(out.iterdir()) and not (out / marker).is_file():
+        raise CliError(
+            f"{flag} {out} is a non-empty folder without {marker}, so not an earlier output"
+            " of this command; give a new or empty folder"
+        )
     return out
 
 
-@contextlib.contextmanager
-def staged_output_dir(path: os.PathLike | str, *, flag: str = "--out") -> Iterator[pathlib.Path]:
-    """Yield a fresh temporary folder beside ``path``; on success it replaces ``path``.
+class OutputStage:
+    """A fresh temporary folder beside ``target`` that replaces it on :meth:`commit`.
 
-    Entering creates the staging folder (and missing parents), so an unwritable target
-    fails here, before the caller simulates anything, with :class:`CliError`. On an
-    exception the staging folder is removed and ``path`` is left as it was; on success an
-    older ``path`` is moved aside, the staging folder renamed into place and the old one
-    deleted, so the folder never mixes files of two runs.
+    Creating the stage creates the folder (and missing parents), so an unwritable target
+    fails at once, before anything is simulated. Leaving the ``with`` block without
+    :meth:`commit` (an error, an early return) deletes the stage and leaves ``target``
+    as it was; :meth:`commit` moves an older ``target`` aside, renames the stage into
+    place and deletes the old one, so a folder never mixes files of two runs.
+
+    Attributes:
+        target: the output folder the user asked for.
+        path: the staging folder to write into, ``.<name>.<pid>.tmp`` beside ``target``.
     """
-    out = pathlib.Path(path)
-    stage = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if stage.exists():
-            shutil.rmtree(stage)
-        stage.mkdir()
-    except OSError as err:
-        raise CliError(f"{flag} {out}: cannot write there ({err.strerror or err})") from None
-    try:
-        yield stage
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    old = out.with_name(f".{out.name}.{os.getpid()}.old")
-    if out.exists():
-        os.replace(out, old)
-    os.replace(stage, out)
-    if old.exists():
+
+    def __init__(self, target: os.PathLike | str, *, flag: str = "--out"):
+        self.target = pathlib.Path(target)
+        self.path = self.target.with_name(f".{self.target.name}.{os.getpid()}.tmp")
+        self._committed = False
+        try:
+            self.target.parent.mkdir(parents=True, exist_ok=True)
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            self.path.mkdir()
+        except OSError as err:
+            reason = err.strerror or str(err)
+            raise CliError(f"{flag} {self.target}: cannot write there ({reason})") from None
+
+    def commit(self) -> pathlib.Path:
+        """Put the staged files in place of ``target``; returns ``target``."""
+        old = self.target.with_name(f".{self.target.name}.{os.getpid()}.old")
+        if self.target.exists():
+            os.replace(self.target, old)
+        os.replace(self.path, self.target)
+        self._committed = True
         shutil.rmtree(old, ignore_errors=True)
+        return self.target
 
+    def discard(self) -> None:
+        """Delete the staging folder (nothing of this run remains)."""
+        if not self._committed:
+            shutil.rmtree(self.path, ignore_errors=True)
 
-def parse_point(text: str, *, flag: str = "--point") -> np.ndarray:
-    """``"x,y,z"`` (m) as a finite float64 (3,) array; else :class:`CliError`."""
-    parts = text.split(",")
-    try:
-        if len(parts) != 3:
-            raise ValueError
-        point = np.array([float(p) for p in parts])
-    except ValueError:
-        raise CliError(f"{flag} must be three numbers x,y,z in m, got {text!r}") from None
-    if not np.all(np.isfinite(point)):
-        raise CliError(f"{flag} must be finite, got {text!r}")
-    return point
+    def __enter__(self) -> OutputStage:
+        return self
 
-
-def check_int_range(value: int, flag: str, lo: int, hi: int | None = None) -> int:
-    """``value`` if ``lo <= value (<= hi)``; else :class:`CliError` naming ``flag``."""
-    if value < lo or (hi is not None and value > hi):
-        accepted = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
-        raise CliError(f"{flag} must be {accepted}, got {value}")
-    return value
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.discard()
 
 
 __all__: Sequence[str] = [
     "EXIT_USAGE",
     "ArgumentParser",
     "CliError",
+    "OutputStage",
+    "add_arch_argument",
     "as_finite_vec3",
     "as_points",
     "as_positive",
-    "check_int_range",
     "check_output_dir",
     "fail",
-    "parse_point",
+    "float_range",
+    "int_range",
+    "point3",
+    "positive_float",
     "require",
-    "staged_output_dir",
 ]

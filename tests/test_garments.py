@@ -394,3 +394,51 @@ def test_shape_tables_are_built_by_keyword():
     assert param.sample_range({}) == (0.1, 0.2)
     with pytest.raises(TypeError):
         CategorySpec(CATEGORIES[0], (param,), (), 0.02, 0, (0.1, 0.2), "d", lambda p: None)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [(["--seeds", "0"], "--seeds must be an integer >= 1, got '0'"),
+     (["--seconds", "nan"], "--seconds must be a finite number > 0 s"),
+     (["--categories", "sock"], "unknown garment category 'sock'"),
+     (["--resolution-scale", "1000"], "outside [0.001, 0.25] m"),
+     (["--arch", "tpu"], "--arch: invalid choice: 'tpu'"),
+     (["--out", "{file}"], "is an existing file; give a folder"),
+     (["--out", "{file}/sheets"], "is a file, not a folder"),
+     (["--out", "{tmp}"], "is a non-empty folder without summary.json")],
+)  # fmt: skip
+def test_cli_bad_input_is_one_line_before_any_work(args, message, tmp_path, capsys):
+    from taichi_garment.garments.cli import main
+
+    existing = tmp_path / "notes.txt"
+    existing.write_text("not a folder")
+    argv = [a.format(file=existing, tmp=tmp_path) for a in args]
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse's own errors
+        code = stop.code
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and message in lines[0], lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]  # nothing written
+
+
+def test_cli_rerun_replaces_the_old_folder_and_a_failed_run_keeps_it(tmp_path, monkeypatch):
+    from taichi_garment.garments import cli
+
+    out = tmp_path / "sheets"
+    args = ["--out", str(out), "--no-sim", "--seeds", "1", "--categories", "scarf"]
+    assert cli.main(args + ["--categories", "top"]) == 0
+    assert (out / "top-seed0.obj").is_file()
+    assert cli.main(args) == 0  # a second run into the same folder: only its own files
+    assert sorted(p.name for p in out.iterdir()) == [
+        "contact_sheet.png", "scarf-seed0.obj", "summary.json"
+    ]  # fmt: skip
+
+    def full_disk(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(cli, "render_contact_sheet", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        cli.main(args[:-1] + ["top"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sheets"]  # no staging left behind
+    assert not (out / "top-seed0.obj").exists()  # the old run is untouched

@@ -165,3 +165,76 @@ def test_cli_bad_input_is_one_line(args, message):
     assert out.returncode == 2
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0], out.stderr
+
+
+def _cli(main, argv, capsys) -> tuple[int, list[str]]:
+    """Exit status and non-empty stderr lines of a CLI's main(argv), run in-process."""
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse's own errors
+        code = stop.code
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    return code, lines
+
+
+@pytest.fixture
+def an_existing_file(tmp_path):
+    path = tmp_path / "notes.txt"
+    path.write_text("not a folder")
+    return path
+
+
+@pytest.mark.parametrize("cli", ["build", "retrieve"])
+@pytest.mark.parametrize(
+    "args, message",
+    [(["--seed", "-1"], "--seed must be an integer >= 0, got '-1'"),
+     (["--garments", "many"], "--garments must be an integer in [1, 9]"),
+     (["--resolution", "nan"], "--resolution must be in [0.005, 0.2] m"),
+     (["--arch", "tpu"], "--arch: invalid choice: 'tpu'"),
+     (["--out", "{file}"], "is an existing file; give a folder"),
+     (["--out", "{file}/pile"], "is a file, not a folder"),
+     (["--out", "{tmp}"], "is a non-empty folder without")],
+)  # fmt: skip
+def test_scene_clis_check_every_argument_before_simulating(
+    cli, args, message, an_existing_file, capsys, monkeypatch
+):
+    import importlib
+
+    import taichi_garment
+
+    # Any of these reaching the simulator would be a bug: make that loud, not slow.
+    monkeypatch.setattr(taichi_garment, "init", lambda *a, **k: pytest.fail("simulated"))
+    main = importlib.import_module(f"scenes.{cli}").main
+    argv = [a.format(file=an_existing_file, tmp=an_existing_file.parent) for a in args]
+    extra = ["--random"] if cli == "retrieve" else []
+    code, lines = _cli(main, ["washer", *argv, *extra], capsys)
+    assert code == 2
+    assert len(lines) == 1 and message in lines[0], lines
+
+
+def test_retrieve_point_must_be_finite(capsys):
+    from scenes.retrieve import main
+
+    code, lines = _cli(main, ["washer", "--point", "nan,0,0"], capsys)
+    assert code == 2 and lines == ["error: --point must be three finite numbers x,y,z in m, "
+                                   "got 'nan,0,0'"]  # fmt: skip
+
+
+def test_failed_build_leaves_no_files_and_keeps_the_old_run(tmp_path, capsys, monkeypatch):
+    import taichi_garment
+    from scenes import pile as pile_module
+    from scenes.build import main
+
+    out = tmp_path / "washer-0"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # an older run's output
+    monkeypatch.setattr(taichi_garment, "init", lambda *a, **k: None)
+
+    def rejected(*args, **kwargs):
+        raise pile_module.PileError("no pile after 6 attempts")
+
+    monkeypatch.setattr(pile_module, "build_pile", rejected)
+    code, lines = _cli(main, ["washer", "--out", str(out)], capsys)
+    assert code == 2 and lines[-1] == "error: no pile after 6 attempts"  # after the bar
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["washer-0"]  # no staging left
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]

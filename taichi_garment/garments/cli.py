@@ -16,9 +16,28 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from taichi_garment.garments.generate import make_garment
+from taichi_garment.garments.generate import (
+    MAX_RESOLUTION,
+    MIN_RESOLUTION,
+    default_resolution,
+    make_garment,
+)
 from taichi_garment.garments.mesh import GarmentMesh
 from taichi_garment.garments.patterns import GarmentCategory, all_specs
+from taichi_garment.validation import (
+    ArgumentParser,
+    CliError,
+    OutputStage,
+    add_arch_argument,
+    check_output_dir,
+    fail,
+    int_range,
+    positive_float,
+)
+
+DEFAULT_OUT = pathlib.Path("renders/garments")
+_SUMMARY = "summary.json"  # also marks a folder as an earlier output of this command
+_SHEET = "contact_sheet.png"
 
 _PALETTE = (
     "#4C72B0",
@@ -122,8 +141,19 @@ def _list(seeds: int) -> None:
     print(f"(particle range over seeds 0-{seeds - 1} at the default resolution)")
 
 
+def _category_list(text: str) -> list[GarmentCategory]:
+    """argparse ``type=``: comma-separated category names."""
+    try:
+        cats = [GarmentCategory.parse(c) for c in text.split(",") if c.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"must be comma-separated categories: {exc}") from None
+    if not cats:
+        raise argparse.ArgumentTypeError("must name at least one category")
+    return cats
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m taichi_garment.garments",
         description="Generate the nine garment categories, write one .obj per garment and a "
         "contact sheet (flat, and after a drop onto the floor).",
@@ -131,51 +161,65 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--out",
         type=pathlib.Path,
-        default=pathlib.Path("renders/garments"),
-        help="output folder (default: renders/garments)",
+        default=DEFAULT_OUT,
+        help=f"output folder (default: {DEFAULT_OUT}); replaced as a whole once all is written",
     )
-    parser.add_argument("--seeds", type=int, default=3, help="seeds per category (default 3)")
+    parser.add_argument(
+        "--seeds", type=int_range(1), default=3, help="seeds per category, >= 1 (default 3)"
+    )
     parser.add_argument(
         "--categories",
-        default=",".join(c.value for c in GarmentCategory),
+        type=_category_list,
+        default=list(GarmentCategory),
         help="comma-separated categories (default: all)",
     )
     parser.add_argument(
         "--resolution-scale",
-        type=float,
+        type=positive_float(""),
         default=1.0,
         help="multiply each category's default edge length (default 1)",
     )
-    parser.add_argument("--seconds", type=float, default=2.0, help="drop duration, s")
+    parser.add_argument(
+        "--seconds", type=positive_float("s"), default=2.0, help="drop duration, s (default 2)"
+    )
     parser.add_argument("--no-sim", action="store_true", help="skip the drop simulation")
-    parser.add_argument("--arch", default="cpu", help="Taichi arch for the drop (default cpu)")
+    add_arch_argument(parser)
     parser.add_argument(
         "--list",
         action="store_true",
         help="print categories, default sizes and particle counts, then exit",
     )
     args = parser.parse_args(argv)
-    if args.seeds < 1:
-        parser.error("--seeds must be >= 1")
-    if not args.resolution_scale > 0:
-        parser.error("--resolution-scale must be > 0")
     if args.list:
         _list(args.seeds)
         return 0
+    for cat in args.categories:
+        h = default_resolution(cat) * args.resolution_scale
+        if not MIN_RESOLUTION <= h <= MAX_RESOLUTION:
+            return fail(
+                f"--resolution-scale {args.resolution_scale:g} gives {cat.value} an edge length"
+                f" of {h:g} m, outside [{MIN_RESOLUTION:g}, {MAX_RESOLUTION:g}] m"
+            )
     try:
-        cats = [GarmentCategory.parse(c) for c in args.categories.split(",") if c.strip()]
-    except ValueError as exc:
-        parser.error(str(exc))
+        stage = OutputStage(check_output_dir(args.out, marker=_SUMMARY))
+    except CliError as err:
+        return fail(str(err))
+    with stage:
+        return _generate(args, stage)
+
+
+def _generate(args, stage: OutputStage) -> int:
     from tqdm import tqdm
 
-    from taichi_garment.garments.patterns import spec
-
     meshes = []
-    jobs = [(c, s) for c in cats for s in range(args.seeds)]
+    jobs = [(c, s) for c in args.categories for s in range(args.seeds)]
     for cat, seed in tqdm(jobs, desc="generate", unit="garment"):
-        h = spec(cat).default_resolution * args.resolution_scale
-        mesh = make_garment(cat, seed=seed, resolution=h)
-        mesh.export(args.out / f"{mesh.name}.obj")
+        h = default_resolution(cat) * args.resolution_scale
+        try:
+            mesh = make_garment(cat, seed=seed, resolution=h)
+        except ValueError as err:  # e.g. a resolution scale that gives no valid mesh
+            return fail(str(err))
+        mesh.export(stage.path / f"{mesh.name}.obj")
         meshes.append(mesh)
     dropped, results = None, None
     if not args.no_sim:
@@ -189,9 +233,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"simulated in {time.perf_counter() - t0:.1f} s wall",
             file=sys.stderr,
         )
-    sheet = render_contact_sheet(
+    render_contact_sheet(
         meshes,
-        args.out / "contact_sheet.png",
+        stage.path / _SHEET,
         dropped=dropped,
         seeds_per_row=args.seeds,
         sim_seconds=args.seconds,
@@ -214,7 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 max_speed=round(r.max_speed, 4),
             )
         summary.append(row)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (stage.path / _SUMMARY).write_text(json.dumps(summary, indent=1))
+    out = stage.commit()
     for row in summary:
         extra = ""
         if "final_stretch" in row:
@@ -223,5 +268,5 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"speed {row['max_speed']:.3f} m/s"
             )
         print(f"{row['name']:<18} {row['particles']:>5} particles{extra}")
-    print(f"wrote {len(meshes)} .obj, {sheet} and {args.out / 'summary.json'}")
+    print(f"wrote {len(meshes)} .obj, {out / _SHEET} and {out / _SUMMARY}")
     return 0
