@@ -5,6 +5,7 @@ CLI::
     python -m affordance.collect --scene washer|sofa|basket --out DIR --piles P
         [--retrievals-per-pile R] [--pick-place-per-pile Q] [--workers W]
         [--backend local|ray] [--address ADDR] [--seed S] [--garments K] [--resolution M]
+        [--no-chain] [--place-checkpoint PLACE.pt]
 
 For pile ``i`` of ``P`` the pile seed is :func:`pile_seed` ``(seed, i)``. The pile is built
 (``env.reset``), observed and snapshotted; then ``R`` random visible points are each tried
@@ -14,10 +15,24 @@ counterfactual labels of one identical state. Retrieval samples are labelled by 
 outcome; pick-and-place samples keep the cloud after the action (``points_after``) and are
 written unlabelled (255): their margin-rule label needs a trained retrieval model.
 
+Snapshot chain (default; ``--no-chain`` turns it off): evaluation retrieves from piles of
+k, k-1, ..., 1 garments, so retrieval data must cover them too. After the ``R`` retrievals
+from a pile, the state after its first successful retrieval (the pile one garment smaller)
+is observed and ``R`` more random retrievals are tried from it, and so on until a level
+has no success or no garment is left.
+
+Pick pass (``--place-checkpoint PLACE.pt``, with ``--retrievals-per-pile 0``): the paper's
+pick label executes a pick with the place module's best place for it. Once a place module
+is trained, this second pass tries ``Q`` random visible pick points per pile, each placed at
+the argmax of the place module's map for that pick, and writes them to ``DIR/pick``
+(``meta["place_source"] = "place_module"``); ``affordance.train --module pick --data
+DIR/pick --retrieval-checkpoint ...`` labels them by the margin rule.
+
 Output::
 
     DIR/retrieval/   manifest.json + shards (affordance.data format, retrieval samples)
-    DIR/adaptation/  the same for pick-and-place samples (only with Q > 0)
+    DIR/adaptation/  the same for random pick-and-place samples (only with Q > 0)
+    DIR/pick/        pick-and-places placed by the place module (the pick pass)
     DIR/skipped.json piles that gave no samples of a kind (pile never settled, every
                      action diverged), so that a resumed run does not redo them
 
@@ -54,6 +69,7 @@ from .data import (
     MANIFEST,
     AdaptationSample,
     DataError,
+    PlaceSource,
     RetrievalSample,
     SampleKind,
     ShardWriter,
@@ -86,6 +102,7 @@ _NO_AUTO_FLUSH = 1 << 40
 # pile (its retrieval shard made it to disk, its adaptation shard did not) draws the same
 # pairs as a run that did both.
 _STREAM = {SampleKind.RETRIEVAL: 1, SampleKind.ADAPTATION: 2}
+_PICK_PASS_STREAM = 3  # the pick pass's random picks
 
 
 class CollectError(ValueError):
@@ -124,6 +141,8 @@ class CollectConfig:
     arch: str = "cpu"
     threads_per_worker: int | None = None  # None: cores / workers
     max_piles: int | None = None
+    chain: bool = True  # retrievals also from the smaller piles after a success
+    place_checkpoint: str | None = None  # the pick pass: places from this place module
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -166,6 +185,23 @@ class CollectConfig:
             raise CollectError("--threads-per-worker must be >= 1")
         if self.max_piles is not None and self.max_piles < 1:
             raise CollectError(f"--max-piles must be >= 1, got {self.max_piles}")
+        if self.place_checkpoint is not None:
+            if self.retrievals_per_pile or not self.pick_place_per_pile:
+                raise CollectError("the pick pass (--place-checkpoint) collects "
+                                   "pick-and-places only: give --retrievals-per-pile 0 and "
+                                   "--pick-place-per-pile > 0")
+            if not pathlib.Path(self.place_checkpoint).is_file():
+                raise CollectError(f"{self.place_checkpoint}: no such place checkpoint")
+
+    @property
+    def pick_pass(self) -> bool:
+        return self.place_checkpoint is not None
+
+    def dir_name(self, kind: SampleKind) -> str:
+        """The subdirectory of ``out`` that holds ``kind`` samples."""
+        if kind is SampleKind.ADAPTATION and self.pick_pass:
+            return "pick"
+        return kind.value
 
     @property
     def kinds(self) -> tuple[SampleKind, ...]:
@@ -178,7 +214,17 @@ class CollectConfig:
                 "categories": list(self.categories) if self.categories else None,
                 "num_points": self.num_points,
                 "retrievals_per_pile": self.retrievals_per_pile,
-                "pick_place_per_pile": self.pick_place_per_pile}
+                "pick_place_per_pile": self.pick_place_per_pile, "chain": self.chain,
+                "place_checkpoint": _file_id(self.place_checkpoint)}
+
+
+def _file_id(path: str | None) -> str | None:
+    """A checkpoint's path and content hash: the pick pass's samples depend on its weights."""
+    if path is None:
+        return None
+    import zlib
+
+    return f"{path} crc32 {zlib.crc32(pathlib.Path(path).read_bytes()):08x}"
 
 
 # --------------------------------------------------------------------------- sampling
@@ -193,9 +239,11 @@ def pile_seed(seed: int, index: int) -> int:
     return int(state[0] >> np.uint64(1))
 
 
-def action_rng(pile: int, kind: SampleKind) -> np.random.Generator:
-    """The generator of pile ``pile``'s ``kind`` actions (independent of everything else)."""
-    return np.random.default_rng([int(pile), _STREAM[SampleKind(kind)]])
+def action_rng(pile: int, kind: SampleKind, pick_pass: bool = False) -> np.random.Generator:
+    """The generator of pile ``pile``'s ``kind`` actions (independent of everything else;
+    the pick pass has its own stream)."""
+    stream = _PICK_PASS_STREAM if pick_pass else _STREAM[SampleKind(kind)]
+    return np.random.default_rng([int(pile), stream])
 
 
 def _visible(points: np.ndarray) -> np.ndarray:
@@ -246,6 +294,8 @@ class PileJob:
     num_points: int
     arch: str = "cpu"
     threads: int | None = None
+    chain: bool = True
+    place_checkpoint: str | None = None
 
 
 @dataclasses.dataclass
@@ -257,6 +307,7 @@ class PileResult:
     dropped: dict[str, int]  # actions not written, by why ("diverged", "empty_after")
     skipped: str = ""  # why the pile gave nothing ("" if it was built)
     wall_time: float = 0.0
+    levels: dict[int, int] = dataclasses.field(default_factory=dict)  # garments -> retrievals
 
     @property
     def attempts(self) -> int:
@@ -297,44 +348,86 @@ def _env_for(job: PileJob):
     return _ENVS[key]
 
 
-def collect_pile(job: PileJob) -> PileResult:
-    """Build pile ``job.pile_seed`` and try its random actions, each from one snapshot."""
-    from scenes.env import OutcomeReason
-    from scenes.pile import PileError
+_PLACE_MODELS: dict[str, Any] = {}  # one place module per checkpoint, per worker process
 
-    start = time.perf_counter()
-    env = _env_for(job)
-    res = PileResult(job, [], [], {}, {})
-    try:
-        obs = env.reset(seed=job.pile_seed)
-    except PileError as e:
-        res.skipped = f"pile: {e}"
-        res.wall_time = time.perf_counter() - start
-        return res
-    pts = np.asarray(obs.points, dtype=np.float32)
-    if len(_visible(pts)) < 2:
-        res.skipped = "no visible garment points"
-        res.wall_time = time.perf_counter() - start
-        return res
-    common = dict(points=pts, garment_ids=obs.garment_ids, categories=obs.categories,
-                  scene=job.scene, pile_seed=job.pile_seed)
+
+def _place_model(path: str, threads: int | None):
+    if path not in _PLACE_MODELS:
+        import torch
+
+        from .checkpoint import load_checkpoint
+        from .modules import ModuleKind
+
+        torch.set_num_threads(threads or 1)  # a worker's share of the cores, as Taichi's
+        _PLACE_MODELS[path], _ = load_checkpoint(path, kind=ModuleKind.PLACE)
+    return _PLACE_MODELS[path]
+
+
+def _best_place(model, points: np.ndarray, pick: int) -> int:
+    """The argmax of the place module's map for the pick at cloud index ``pick``."""
+    import torch
+
+    with torch.no_grad():
+        scores = model(torch.from_numpy(points)[None], torch.tensor([pick]))[0]
+    return int(torch.argmax(scores))
+
+
+def _samples_common(job: PileJob, obs, pts: np.ndarray) -> dict[str, Any]:
+    return dict(points=pts, garment_ids=obs.garment_ids, categories=obs.categories,
+                scene=job.scene, pile_seed=job.pile_seed)
+
+
+def _collect_retrievals(env, job: PileJob, obs, res: PileResult,
+                        reasons: collections.Counter, dropped: collections.Counter) -> None:
+    """``job.retrievals`` random retrievals from the current pile and, with ``job.chain``,
+    from each smaller pile reached by a successful one (a snapshot chain)."""
+    from scenes.env import OutcomeReason
+
+    rng = action_rng(job.pile_seed, SampleKind.RETRIEVAL)
     snap = env.snapshot()
-    reasons: collections.Counter = collections.Counter()
-    dropped: collections.Counter = collections.Counter()
-    idx = sample_retrieval_indices(pts, job.retrievals, action_rng(job.pile_seed,
-                                                                    SampleKind.RETRIEVAL))
-    for i in idx:
+    pts = np.asarray(obs.points, dtype=np.float32)
+    while True:
+        common = _samples_common(job, obs, pts)
+        smaller = None  # the state after this level's first successful retrieval
+        for i in sample_retrieval_indices(pts, job.retrievals, rng):
+            env.restore(snap)
+            out = env.retrieve(pts[i])
+            if out.reason is OutcomeReason.DIVERGED:
+                dropped["diverged"] += 1  # a simulator failure says nothing about the point
+                continue
+            reasons[out.reason.value] += 1
+            res.levels[obs.garments_left] = res.levels.get(obs.garments_left, 0) + 1
+            res.retrieval.append(RetrievalSample(
+                **common, action_point=pts[i], action_index=int(i), label=int(out.success),
+                reason="" if out.success else out.reason.value))
+            if out.success and smaller is None and env.garments_left:
+                smaller = env.snapshot()
+        if not job.chain or smaller is None:
+            return
+        snap = smaller
         env.restore(snap)
-        out = env.retrieve(pts[i])
-        if out.reason is OutcomeReason.DIVERGED:
-            dropped["diverged"] += 1  # a simulator failure says nothing about the point
-            continue
-        reasons[out.reason.value] += 1
-        res.retrieval.append(RetrievalSample(
-            **common, action_point=pts[i], action_index=int(i), label=int(out.success),
-            reason="" if out.success else out.reason.value))
-    pairs = sample_pick_place_indices(pts, job.pick_places,
-                                      action_rng(job.pile_seed, SampleKind.ADAPTATION))
+        obs = env.observe()
+        pts = np.asarray(obs.points, dtype=np.float32)
+        if len(_visible(pts)) < 2:
+            return  # the smaller pile is out of view
+
+
+def _collect_pick_places(env, job: PileJob, snap, obs, res: PileResult,
+                         dropped: collections.Counter) -> None:
+    """``job.pick_places`` pick-and-places from the snapshot: random (pick, place) pairs,
+    or, in the pick pass, random picks placed at the place module's best point."""
+    from scenes.env import OutcomeReason
+
+    pts = np.asarray(obs.points, dtype=np.float32)
+    common = _samples_common(job, obs, pts)
+    if job.place_checkpoint is None:
+        pairs = sample_pick_place_indices(pts, job.pick_places,
+                                          action_rng(job.pile_seed, SampleKind.ADAPTATION))
+    else:
+        model = _place_model(job.place_checkpoint, job.threads)
+        picks = sample_retrieval_indices(
+            pts, job.pick_places, action_rng(job.pile_seed, SampleKind.ADAPTATION, True))
+        pairs = [(int(i), _best_place(model, pts, int(i))) for i in picks]
     for i, j in pairs:
         env.restore(snap)
         out = env.pick_place(pts[i], pts[j])
@@ -349,6 +442,33 @@ def collect_pile(job: PileJob) -> PileResult:
             **common, pick_point=pts[i], place_point=pts[j], pick_index=int(i),
             place_index=int(j), points_after=after,
             reason="" if out.success else out.reason.value))
+
+
+def collect_pile(job: PileJob) -> PileResult:
+    """Build pile ``job.pile_seed`` and try its random actions, each from one snapshot
+    (retrievals also from the smaller piles of the snapshot chain)."""
+    from scenes.pile import PileError
+
+    start = time.perf_counter()
+    env = _env_for(job)
+    res = PileResult(job, [], [], {}, {})
+    try:
+        obs = env.reset(seed=job.pile_seed)
+    except PileError as e:
+        res.skipped = f"pile: {e}"
+        res.wall_time = time.perf_counter() - start
+        return res
+    if len(_visible(np.asarray(obs.points))) < 2:
+        res.skipped = "no visible garment points"
+        res.wall_time = time.perf_counter() - start
+        return res
+    snap = env.snapshot()
+    reasons: collections.Counter = collections.Counter()
+    dropped: collections.Counter = collections.Counter()
+    if job.retrievals:
+        _collect_retrievals(env, job, obs, res, reasons, dropped)
+    if job.pick_places:
+        _collect_pick_places(env, job, snap, obs, res, dropped)
     res.reasons, res.dropped = dict(reasons), dict(dropped)
     res.wall_time = time.perf_counter() - start
     return res
@@ -430,6 +550,7 @@ class CollectStats:
     pick_places: int = 0
     reasons: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     dropped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    levels: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     wall_time: float = 0.0
     stopped_early: bool = False
 
@@ -443,9 +564,12 @@ class CollectStats:
 
     def summary(self) -> str:
         ratio = f"{self.success_ratio:.1%}" if self.retrievals else "n/a"
+        sizes = ", ".join(f"{k} garments {n}" for k, n in sorted(self.levels.items(),
+                                                                  reverse=True))
         return (f"{self.piles_done} piles collected ({self.piles_skipped} gave no samples, "
                 f"{self.piles_already_done} already on disk) into {self.out}: "
-                f"{self.retrievals} retrievals ({self.successes} successes, {ratio}), "
+                f"{self.retrievals} retrievals ({self.successes} successes, {ratio}"
+                f"{'; ' + sizes if sizes else ''}), "
                 f"{self.pick_places} pick-and-places, "
                 f"{self.attempts} attempts in {self.wall_time:.1f} s "
                 f"({self.attempts_per_s:.2f} attempts/s)")
@@ -463,7 +587,7 @@ class _Sink:
         settings = cfg.sample_settings()
         self.writers: dict[SampleKind, ShardWriter] = {}
         for kind in cfg.kinds:
-            d = self.root / kind.value
+            d = self.root / cfg.dir_name(kind)
             meta = read_manifest(d).get("meta", {}) if (d / MANIFEST).is_file() else {}
             old = meta.get("collect", {}).get(cfg.scene)
             if old is not None and old != settings:
@@ -472,9 +596,13 @@ class _Sink:
                     f"{d} holds {cfg.scene} piles collected with other settings "
                     f"(old, new: {diff}); resume with the same ones or use another --out")
             collect_meta = {**meta.get("collect", {}), cfg.scene: settings}
+            extra = {}
+            if kind is SampleKind.ADAPTATION:
+                extra["place_source"] = (PlaceSource.PLACE_MODULE if cfg.pick_pass
+                                         else PlaceSource.RANDOM).value
             self.writers[kind] = ShardWriter(
                 d, kind, shard_size=_NO_AUTO_FLUSH, num_points=cfg.num_points,
-                meta={"collector": "affordance.collect", "collect": collect_meta})
+                meta={"collector": "affordance.collect", "collect": collect_meta, **extra})
         self.skipped = self._read_skipped()
 
     def _read_skipped(self) -> list[dict[str, Any]]:
@@ -493,7 +621,8 @@ class _Sink:
 
     def done(self, kind: SampleKind) -> set[tuple[str, int]]:
         return self.writers[kind].completed_piles() | {
-            (p["scene"], p["pile_seed"]) for p in self.skipped if p["kind"] == kind.value}
+            (p["scene"], p["pile_seed"]) for p in self.skipped
+            if p["kind"] == self.cfg.dir_name(kind)}
 
     def write(self, res: PileResult) -> None:
         job = res.job
@@ -511,7 +640,8 @@ class _Sink:
             else:
                 why = res.skipped or ", ".join(f"{k} {v}" for k, v in res.dropped.items())
                 self.skipped.append(dict(scene=job.scene, pile_seed=job.pile_seed,
-                                         kind=kind.value, reason=why or "no samples"))
+                                         kind=self.cfg.dir_name(kind),
+                                         reason=why or "no samples"))
                 wrote_skip = True
         if wrote_skip:
             text = json.dumps({"format": SKIPPED_FORMAT, "piles": self.skipped}, indent=1)
@@ -538,7 +668,8 @@ def plan(cfg: CollectConfig, sink: _Sink | None = None) -> tuple[list[PileJob], 
             retrievals=cfg.retrievals_per_pile if SampleKind.RETRIEVAL in need else 0,
             pick_places=cfg.pick_place_per_pile if SampleKind.ADAPTATION in need else 0,
             garments=cfg.garments, resolution=cfg.resolution, categories=cfg.categories,
-            num_points=cfg.num_points, arch=cfg.arch))
+            num_points=cfg.num_points, arch=cfg.arch, chain=cfg.chain,
+            place_checkpoint=cfg.place_checkpoint))
     return jobs, already
 
 
@@ -584,6 +715,7 @@ def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = N
             stats.pick_places += len(res.adaptation)
             stats.reasons.update(res.reasons)
             stats.dropped.update(res.dropped)
+            stats.levels.update(res.levels)
             stats.wall_time = time.perf_counter() - start
             bar.update(1)
             bar.set_postfix(attempts_per_s=f"{stats.attempts_per_s:.2f}",
@@ -632,6 +764,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads-per-worker", type=int, help="Taichi CPU threads per worker "
                    "(default: cores / workers; 1 on Ray)")
     p.add_argument("--max-piles", type=int, help="stop after this many new piles")
+    p.add_argument("--no-chain", action="store_true",
+                   help="retrievals from the full pile only (default: also from each smaller "
+                        "pile reached by a successful retrieval)")
+    p.add_argument("--place-checkpoint", metavar="PLACE.pt",
+                   help="the pick pass: random picks placed at this place module's best "
+                        "point, written to OUT/pick (needs --retrievals-per-pile 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -644,7 +782,8 @@ def config_from_args(a: argparse.Namespace) -> CollectConfig:
         resolution=a.resolution,
         categories=tuple(c for c in a.categories.split(",") if c) if a.categories else None,
         num_points=a.num_points, arch=a.arch, threads_per_worker=a.threads_per_worker,
-        max_piles=a.max_piles, progress=not a.no_progress)
+        max_piles=a.max_piles, chain=not a.no_chain, place_checkpoint=a.place_checkpoint,
+        progress=not a.no_progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -665,7 +804,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if stats.stopped_early:
         print(f"stopped after --max-piles {cfg.max_piles}; rerun to collect the rest")
     for kind in cfg.kinds:
-        print(f"  {kind.value}: {pathlib.Path(cfg.out) / kind.value}")
+        print(f"  {cfg.dir_name(kind)}: {pathlib.Path(cfg.out) / cfg.dir_name(kind)}")
     return 0
 
 

@@ -35,11 +35,15 @@ modules; ``offline``: offline random-strategy data only, for ``offline`` and ``w
 (the second is what ``python -m affordance.train --out DIR/<scene>/<stage>/<module>``
 writes). Missing ones are reported in one line before any simulation starts.
 
-Metrics per scene and policy: retrieval success rate (successes / retrieval attempts, the
-paper's number) with a 95 % Wilson interval, garments retrieved per episode, piles cleared,
-adaptation rounds per retrieval, retrieval failure reasons, and the policy's decision time
-per step. Outputs (written atomically) under ``--out``: ``results.json``, ``results.md`` and,
-with ``--figures``, ``figures/*.png``. Everything in ``results.json`` except ``timing`` is
+Metrics per scene and policy: retrieval success rate (successes / attempts, the paper's
+number; an attempt is a retrieval or a failed adaptation, which ends the episode like a
+failed retrieval: otherwise a policy could escape a hard pile by throwing a garment out)
+with a 95 % Wilson interval, garments retrieved per episode, piles cleared, adaptation
+rounds per retrieval, failure reasons (retrievals and adaptations), the ``P_high``
+threshold of each learned policy (calibrated, or the paper's 0.9 with
+``--paper-threshold``), and the policy's decision time per step. Outputs (written
+atomically) under ``--out``: ``results.json``, ``results.md`` and, with ``--figures``,
+``figures/*.png``. Everything in ``results.json`` except ``timing`` is
 deterministic for a fixed seed.
 """
 
@@ -63,7 +67,7 @@ import numpy as np
 
 from taichi_garment.atomic import atomic_write_text
 
-from .modules import AffordanceModel, ModuleKind
+from .modules import PAPER_HIGH_THRESHOLD, AffordanceModel, ModuleKind
 from .policy import (
     Action,
     ActionKind,
@@ -178,6 +182,7 @@ class EvalConfig:
     figures: bool = False
     arch: str = "auto"
     stage: Stage | None = None  # every learned policy on this stage's modules
+    paper_threshold: bool = False  # P_high at the paper's 0.9, not the calibrated threshold
 
     def __post_init__(self) -> None:
         from scenes.config import scene_names
@@ -322,7 +327,8 @@ def checkpoint_factory(config: EvalConfig) -> PolicyFactory:
         spec = policy_spec(name)
         stage = config.stage or spec.stage
         kw = {k.value: models[(scene, stage, k)] for k in spec.modules}
-        return make_policy(name, rng=rng, scene=scene, **kw)
+        threshold = PAPER_HIGH_THRESHOLD if config.paper_threshold else None
+        return make_policy(name, rng=rng, scene=scene, p_high_threshold=threshold, **kw)
 
     return factory
 
@@ -361,6 +367,7 @@ def _step_record(action: Action, outcome) -> dict[str, Any]:
 class EpisodeEnd(enum.Enum):
     CLEARED = "cleared"  # every garment retrieved
     RETRIEVAL_FAILED = "retrieval_failed"
+    ADAPTATION_FAILED = "adaptation_failed"  # a pick-and-place the judge failed
     STEP_BUDGET = "step_budget"
     DIVERGED = "diverged"
     # Garments are left but the camera sees none of them (an adaptation moved them out of
@@ -416,32 +423,48 @@ def run_episode(env, policy: Policy, capture: _Capture | None = None
         end = EpisodeEnd.CLEARED
     elif last is not None and last["kind"] == "retrieve" and not last["success"]:
         end = EpisodeEnd.RETRIEVAL_FAILED
+    elif last is not None and _failed_adaptation(last):
+        end = EpisodeEnd.ADAPTATION_FAILED
     else:
         end = EpisodeEnd.STEP_BUDGET
     return {"steps": steps, "retrieved": retrieved, "end": end.value}, times
 
 
+def _failed_adaptation(step: Mapping[str, Any]) -> bool:
+    from scenes.judge import OutcomeReason
+
+    return step["kind"] == "pick_place" and OutcomeReason(step["reason"]).failed_adaptation
+
+
 def summarise(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Success rate (with its Wilson interval) and the other metrics over episodes."""
+    """Success rate (with its Wilson interval) and the other metrics over episodes.
+
+    Attempts are retrievals and failed adaptations (each ends its episode): the success
+    rate is successful retrievals over attempts."""
     retrievals = [s for e in episodes for s in e["steps"] if s["kind"] == "retrieve"]
     adaptations = [s for e in episodes for s in e["steps"] if s["kind"] == "pick_place"]
-    n, k = len(retrievals), sum(s["success"] for s in retrievals)
+    failed_adaptations = [s for s in adaptations if _failed_adaptation(s)]
+    attempts = retrievals + failed_adaptations
+    n, k = len(attempts), sum(s["success"] for s in retrievals)
     lo, hi = wilson_interval(k, n)
     per_episode = [e["retrieved"] for e in episodes]
     rounds = Counter(str(s["rounds"]) for s in retrievals)
     return {
         "num_episodes": len(episodes),
-        "retrievals": n,
+        "attempts": n,
+        "retrievals": len(retrievals),
+        "failed_adaptations": len(failed_adaptations),
         "successes": k,
         "success_rate": (k / n) if n else None,
         "ci95": [round(lo, 6), round(hi, 6)],
         "garments_per_episode": float(np.mean(per_episode)) if per_episode else 0.0,
         "cleared": sum(e["end"] == EpisodeEnd.CLEARED.value for e in episodes),
         "ends": dict(sorted(Counter(e["end"] for e in episodes).items())),
-        "failure_reasons": dict(sorted(Counter(s["reason"] for s in retrievals
+        "failure_reasons": dict(sorted(Counter(s["reason"] for s in attempts
                                                if not s["success"]).items())),
         "adaptations": len(adaptations),
-        "adaptations_per_retrieval": (len(adaptations) / n) if n else None,
+        "adaptations_per_retrieval": (len(adaptations) / len(retrievals)) if retrievals
+        else None,
         "adaptation_failures": dict(sorted(Counter(s["reason"] for s in adaptations
                                                    if not s["success"]).items())),
         "rounds_before_retrieval": dict(sorted(rounds.items())),
@@ -542,10 +565,19 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
                 if progress:
                     progress(f"{scene} episode {i + 1}/{len(seeds)} (pile {pile_seed}) {name}: "
                              f"{record['retrieved']} retrieved, {record['end']}")
-        results[scene] = {name: {**summarise(eps), "episodes": eps}
+        results[scene] = {name: {**summarise(eps), **_threshold(policies[name]),
+                                 "episodes": eps}
                           for name, eps in episodes.items()}
         timing[scene] = {name: _timing(t) for name, t in times.items()}
     return EvalReport(config, results, timing, heatmaps, time.perf_counter() - start, skipped)
+
+
+def _threshold(policy) -> dict[str, Any]:
+    """The P_high threshold a learned policy used, and where it came from."""
+    if not isinstance(policy, AffordancePolicy):
+        return {}
+    return {"p_high_threshold": round(policy.p_high_threshold, 6),
+            "p_high_threshold_source": policy.threshold_source}
 
 
 def _built_piles(config: EvalConfig, env, skipped: list[dict[str, Any]],
@@ -587,7 +619,7 @@ def _rate(s: Mapping[str, Any]) -> str:
 
 
 _COLUMNS = ("scene", "policy", "success [95% CI]", "succ/att", "garments/ep", "cleared",
-            "adapt/retr", "decision s", "retrieval failures")
+            "adapt/retr", "decision s", "failures (retrieval and adaptation)")
 
 
 def _rows(report: EvalReport) -> list[list[str]]:
@@ -597,7 +629,7 @@ def _rows(report: EvalReport) -> list[list[str]]:
             t = report.timing[scene][name]
             fails = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items()) or "-"
             apr = s["adaptations_per_retrieval"]
-            rows.append([scene, name, _rate(s), f"{s['successes']}/{s['retrievals']}",
+            rows.append([scene, name, _rate(s), f"{s['successes']}/{s['attempts']}",
                          f"{s['garments_per_episode']:.2f}", f"{s['cleared']}/{s['num_episodes']}",
                          "n/a" if apr is None else f"{apr:.2f}",
                          f"{t['decision_s_mean']:.3f}", fails])
@@ -620,7 +652,8 @@ def _markdown(report: EvalReport) -> str:
         f"Split `{c.split.value}`, {c.episodes} episode(s) per scene, seed {c.seed}; "
         f"pile seeds {c.pile_seeds()[0]}..{c.pile_seeds()[-1]} (training piles use 63-bit "
         "hashed seeds). Every policy ran on the same piles.",
-        "Success rate = successful retrievals / retrieval attempts, 95 % Wilson interval; "
+        "Success rate = successful retrievals / attempts (retrievals and failed "
+        "adaptations, each of which ends its episode), 95 % Wilson interval; "
         "decision s = the policy's mean time per step.",
         "",
     ]
@@ -686,6 +719,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", choices=[st.value for st in Stage],
                    help="every learned policy on this stage's modules (e.g. offline, for "
                         "runs without the online stage; default: each policy's own)")
+    p.add_argument("--paper-threshold", action="store_true",
+                   help="P_high at the paper's fixed 0.9 instead of each retrieval "
+                        "checkpoint's calibrated threshold")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     return p
 
@@ -702,7 +738,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,
-            arch=a.arch, stage=a.stage)
+            arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold)
         factory = checkpoint_factory(config)  # fail on missing checkpoints before simulating
         progress = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
         report = evaluate(config, factory, progress)

@@ -5,6 +5,7 @@ clouds and 2 retrievals + 1 pick-and-place per pile, so a pile takes seconds."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -163,9 +164,109 @@ def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
     assert done == 2 and [j.index for j in jobs] == [1]
     with pytest.raises(C.CollectError, match="other settings"):
         C._Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
+    with pytest.raises(C.CollectError, match="other settings"):
+        C._Sink(_cfg(tmp_path, num_points=16, chain=False))
+
+
+def test_pick_pass_config(tmp_path):
+    ckpt = tmp_path / "place.pt"
+    with pytest.raises(C.CollectError, match="no such place checkpoint"):
+        _cfg(tmp_path, retrievals_per_pile=0, place_checkpoint=str(ckpt))
+    ckpt.write_bytes(b"x")
+    with pytest.raises(C.CollectError, match="--retrievals-per-pile 0"):
+        _cfg(tmp_path, place_checkpoint=str(ckpt))
+    cfg = _cfg(tmp_path, retrievals_per_pile=0, place_checkpoint=str(ckpt))
+    assert cfg.kinds == (SampleKind.ADAPTATION,) and cfg.dir_name(SampleKind.ADAPTATION) == "pick"
+    assert _cfg(tmp_path).dir_name(SampleKind.ADAPTATION) == "adaptation"
+    assert "crc32" in cfg.sample_settings()["place_checkpoint"]
 
 
 # --------------------------------------------------------------------------- simulator
+
+
+SOFA_JOB = dict(scene="sofa", index=0, pile_seed=3, garments=2, resolution=0.04,
+                categories=("skirt", "underpants", "hat", "top"), num_points=512)
+
+
+class ChainEnv:
+    """A stand-in pile of 3 garments stacked in z (8 points each): a retrieval at a point
+    of the top garment left succeeds and removes it, anywhere else it fails. Snapshots are
+    the set of garments left."""
+
+    def __init__(self):
+        self.left = [0, 1, 2]
+
+    def reset(self, seed):
+        self.left = [0, 1, 2]
+        return self.observe()
+
+    @property
+    def garments_left(self):
+        return len(self.left)
+
+    def observe(self):
+        from types import SimpleNamespace
+
+        rng = np.random.default_rng(len(self.left))
+        pts = np.concatenate([rng.random((8, 3)) * 0.1 + (0, 0, 0.2 * g) for g in self.left])
+        ids = np.repeat(self.left, 8)
+        return SimpleNamespace(points=pts.astype(np.float32), garment_ids=ids,
+                               categories=("top", "skirt", "hat"),
+                               garments_left=len(self.left))
+
+    def snapshot(self):
+        return tuple(self.left)
+
+    def restore(self, snap):
+        self.left = list(snap)
+
+    def retrieve(self, point):
+        from types import SimpleNamespace
+
+        from scenes.env import OutcomeReason
+
+        top = max(self.left)
+        ok = point[2] >= 0.2 * top
+        if ok:
+            self.left.remove(top)
+        reason = OutcomeReason.SUCCESS if ok else OutcomeReason.OTHERS_DRAGGED_OUT
+        return SimpleNamespace(success=ok, reason=reason)
+
+
+def test_retrievals_continue_on_the_smaller_pile(monkeypatch):
+    # R = 4 random retrievals per pile size: each level has points of the top garment
+    # among them, so the chain goes 3 -> 2 -> 1 garments; without it, the full pile only.
+    monkeypatch.setattr(C, "_env_for", lambda job: ChainEnv())
+    job = C.PileJob(**SOFA_JOB, retrievals=4, pick_places=0)
+    res = C.collect_pile(job)
+    assert res.levels == {3: 4, 2: 4, 1: 4}
+    visible = [len(set(s.garment_ids.tolist())) for s in res.retrieval]
+    assert visible == [3] * 4 + [2] * 4 + [1] * 4
+    # Every label is the outcome on its own level's pile.
+    for s in res.retrieval:
+        assert s.label == int(s.action_point[2] >= 0.2 * s.garment_ids.max())
+    assert C.collect_pile(job).retrieval[5].action_index == res.retrieval[5].action_index
+    flat = C.collect_pile(dataclasses.replace(job, chain=False))
+    assert flat.levels == {3: 4}
+
+
+def test_pick_pass_places_at_the_place_modules_argmax(ti_cpu, tmp_path):
+    import torch
+
+    from affordance.checkpoint import save_checkpoint
+    from affordance.modules import ModuleKind, build_model, config_class
+
+    torch.manual_seed(0)
+    model = build_model(ModuleKind.PLACE, config_class(ModuleKind.PLACE).tiny())
+    path = save_checkpoint(tmp_path / "place.pt", model, model.config, 0, 0)
+    res = C.collect_pile(C.PileJob(**SOFA_JOB, retrievals=0, pick_places=2,
+                                   place_checkpoint=str(path)))
+    assert len(res.adaptation) == 2
+    for s in res.adaptation:
+        with torch.no_grad():
+            scores = model.eval()(torch.from_numpy(s.points)[None],
+                                  torch.tensor([s.pick_index]))[0]
+        assert s.place_index == int(torch.argmax(scores))
 
 
 @pytest.fixture(scope="module")
@@ -185,10 +286,16 @@ def test_two_local_workers_write_every_pile_once(two_workers):
         m = read_manifest(out / kind.value)
         assert m["sample_kind"] == kind.value and m["num_points"] == SMALL["num_points"]
         assert m["meta"]["collect"]["washer"]["retrievals_per_pile"] == R
-        # One shard per pile, every built pile exactly once with all its samples.
+        # One shard per pile, every built pile exactly once with all its samples (the
+        # retrievals of a pile: R per pile size of its snapshot chain).
         assert sorted(p for sh in m["shards"] for _, p in sh["piles"]) == built
-        assert all(sh["num_samples"] == per_pile for sh in m["shards"])
-        assert _piles(out, kind) == sorted(built * per_pile)
+        if kind is SampleKind.RETRIEVAL:
+            assert all(sh["num_samples"] >= per_pile for sh in m["shards"])
+            assert sum(sh["num_samples"] for sh in m["shards"]) == stats.retrievals
+        else:
+            assert all(sh["num_samples"] == per_pile for sh in m["shards"])
+            assert _piles(out, kind) == sorted(built * per_pile)
+            assert m["meta"]["place_source"] == "random"
     a = _load(out, SampleKind.ADAPTATION)
     assert (a["label"] == 255).all() and a["points_after"].shape == a["points"].shape
     assert not np.array_equal(a["points_after"], a["points"])  # the action moved cloth

@@ -143,3 +143,59 @@ def test_retrieve_cli_bad_point_is_one_line():
     assert out.returncode == 2
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--point must be three numbers" in lines[0]
+
+
+def test_pick_place_onto_the_floor_fails_and_ends_the_episode(env, start):
+    # Placing a garment on the floor beside the sofa was a "successful" adaptation; the
+    # judge fails it (its own reason) and the episode ends, as after a failed retrieval.
+    snap, obs = start
+    env.restore(snap)
+    g = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
+    out = env.pick_place(_highest_point_of(obs, g), (-1.2, 0.0, 0.0))
+    assert not out.success and out.target == g
+    assert out.reason is OutcomeReason.ADAPTATION_TOUCHED_FLOOR, out
+    assert out.reason.failed_adaptation and env.done
+    env.restore(snap)
+    assert not env.done  # restore brings the episode back
+
+
+def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start):
+    # Shrink the pile region so that the lower garment already lies partly outside it when
+    # the retrieval starts (as if an earlier action had pulled it over the edge). Retrieving
+    # the top garment does not move it: not dragged out by this retrieval.
+    from scenes.judge import Judge
+
+    snap, obs = start
+    env.restore(snap)
+    top = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
+    other = 1 - top
+    xo = env.garment_positions(other)
+    region = env.config.pile_region
+    cut = float(np.median(xo[:, 0]))
+    shrunk = BoxRegion(lo=(cut, region.lo[1], region.lo[2]), hi=region.hi)
+    config, judge = env.config, env._judge
+    try:
+        env.config = config.replace(pile_region=shrunk)
+        env._judge = Judge.for_model(env.config, env.pile.model)
+        before = env.judge.outside_fractions(env.pile.state.positions())[other]
+        assert before > config.judge.dragged_fraction  # absolutely, it counts as "out"
+        out = env.retrieve(_highest_point_of(obs, top))
+    finally:
+        env.config, env._judge = config, judge
+    assert out.success and out.moved_out == (), out
+
+
+def test_support_relation_uses_the_scene_parameters(env, start):
+    from scenes.config import SupportConfig
+
+    snap, _ = start
+    env.restore(snap)
+    rel = env.support_relation()
+    assert set(rel) == set(env.garments_left_ids)
+    assert any(rel.values())  # the second garment was dropped onto the first
+    config = env.config
+    try:
+        env.config = config.replace(support=SupportConfig(min_area=1.0))  # 1 m^2: never
+        assert not any(env.support_relation().values())
+    finally:
+        env.config = config

@@ -30,6 +30,7 @@ from affordance.evaluate import (
 )
 from affordance.modules import (
     AffordanceModel,
+    HighThreshold,
     ModuleKind,
     build_model,
     config_class,
@@ -49,9 +50,9 @@ from affordance.policy import (
     make_policy,
     policy_names,
     policy_spec,
-    support_relation_from_positions,
+    support_relation,
 )
-from scenes.config import FixtureKind
+from scenes.config import FixtureKind, SupportConfig
 
 SMALL = ("skirt", "underpants", "hat", "top")  # compact: coarse piles fit the fixtures
 
@@ -211,7 +212,8 @@ def test_heuristic_and_support_baselines():
     g = np.stack(np.meshgrid(np.linspace(0, 0.2, 11), np.linspace(0, 0.2, 11)), -1).reshape(-1, 2)
     lower = np.c_[g, np.zeros(len(g))]
     upper = np.c_[g, np.full(len(g), 0.01)]
-    rel = support_relation_from_positions({0: lower, 1: upper})
+    areas = {0: np.full(len(g), 4e-4), 1: np.full(len(g), 4e-4)}  # 2 cm grid: 4 cm^2 each
+    rel = support_relation({0: lower, 1: upper}, areas, SupportConfig())
     assert rel == {0: {1}, 1: set()}
     ids = np.r_[np.zeros(30, np.int32), np.ones(10, np.int32)]
     assert choose_free_garment(rel, ids) == 1
@@ -224,6 +226,40 @@ def test_heuristic_and_support_baselines():
     assert np.allclose(point, centre)
     with pytest.raises(PolicyError, match="bind"):
         SupportRelationPolicy().act(Obs(obs_pts, ids))
+
+    # bind() takes the environment's relation (the judge's rule with the scene's
+    # parameters), not a copy of the rule with other constants.
+    class Env:
+        calls = 0
+
+        def support_relation(self):
+            Env.calls += 1
+            return {0: {1}, 1: set()}
+
+    bound = SupportRelationPolicy()
+    bound.bind(Env())
+    assert np.allclose(bound.act(Obs(obs_pts, ids)).point, centre) and Env.calls == 1
+    with pytest.raises(PolicyError, match="support_relation"):
+        SupportRelationPolicy().bind(object())
+
+
+def test_p_high_uses_the_calibrated_threshold_unless_the_papers_is_asked_for():
+    # Every retrieval score is 0.5 (0.99 for the last point): with the paper's 0.9, P_high
+    # is 1/50 < 0.1 and the policy adapts; with a calibrated threshold of 0.4 (a model whose
+    # held-out successes score above 0.4), P_high is 1 and it retrieves at once.
+    r, pk, pl = fakes(high_fraction=0.02)
+    obs = cloud()
+    assert AffordancePolicy(r, pk, pl).act(obs).kind is ActionKind.PICK_PLACE
+    r.calibration = HighThreshold(0.4, 0.9, 0.95, 20, 100)
+    calibrated = AffordancePolicy(r, pk, pl)
+    assert calibrated.p_high_threshold == 0.4 and calibrated.threshold_source == "calibrated"
+    a = calibrated.act(obs)
+    assert a.kind is ActionKind.RETRIEVE and a.p_high == pytest.approx(1.0)
+    paper = make_policy("full", retrieval=r, pick=pk, place=pl, p_high_threshold=0.9)
+    assert paper.p_high_threshold == 0.9 and paper.act(obs).kind is ActionKind.PICK_PLACE
+    # A calibration that found no threshold falls back to the paper's.
+    r.calibration = HighThreshold(None, 0.9, None, 0, 100)
+    assert AffordancePolicy(r, pk, pl).p_high_threshold == 0.9
 
 
 def test_pile_seeds_are_disjoint_from_training_and_each_other():
@@ -273,6 +309,20 @@ def test_summary_counts_retrievals():
     assert (s["successes"], s["retrievals"], s["adaptations"]) == (1, 2, 1)
     assert s["failure_reasons"] == {"others_dragged_out": 1}
     assert s["ci95"] == pytest.approx(wilson_interval(1, 2), abs=1e-6)
+    # A failed adaptation ends its episode and is a failed attempt: a policy that throws a
+    # garment out of a hard pile does not escape the count.
+    eps.append({"steps": [{"kind": "pick_place", "success": False,
+                           "reason": "adaptation_out_of_pile", "rounds": 1},
+                          ], "retrieved": 0, "end": "adaptation_failed"})
+    eps.append({"steps": [{"kind": "pick_place", "success": False,
+                           "reason": "nothing_grasped", "rounds": 1},
+                          {"kind": "retrieve", "success": True, "reason": "success",
+                           "rounds": 1}], "retrieved": 1, "end": "cleared"})
+    s = summarise(eps)
+    assert (s["successes"], s["attempts"], s["retrievals"]) == (2, 4, 3)
+    assert s["success_rate"] == pytest.approx(0.5) and s["failed_adaptations"] == 1
+    assert s["failure_reasons"] == {"adaptation_out_of_pile": 1, "others_dragged_out": 1}
+    assert s["adaptation_failures"] == {"adaptation_out_of_pile": 1, "nothing_grasped": 1}
 
 
 def test_episode_ends_when_nothing_is_visible():
@@ -302,6 +352,32 @@ def test_episode_ends_when_nothing_is_visible():
     assert record["end"] == "nothing_visible" and len(record["steps"]) == 1 and len(times) == 1
 
 
+def test_failed_adaptation_ends_the_episode_with_its_own_end():
+    from scenes.env import OutcomeReason
+
+    class Env:
+        done = False
+        garments_left_ids = (0, 1)
+
+        def observe(self):
+            return type("Obs", (), {"points": np.random.default_rng(0).random((64, 3))})()
+
+        def pick_place(self, pick, place):
+            self.done = True  # what GarmentPileEnv does after a failed adaptation
+            return type("Outcome", (), {"success": False,
+                                        "reason": OutcomeReason.ADAPTATION_OUT_OF_PILE,
+                                        "target": 0, "moved_out": [], "sim_time": 1.0})()
+
+    class PickPlaceOnce:
+        def act(self, obs):
+            return Action.pick_place(obs.points[0], obs.points[1])
+
+    record, _ = run_episode(Env(), PickPlaceOnce())
+    assert record["end"] == "adaptation_failed" and len(record["steps"]) == 1
+    s = summarise([record])
+    assert (s["attempts"], s["successes"], s["success_rate"]) == (1, 0, 0.0)
+
+
 # --------------------------------------------------------------------------- simulated
 
 
@@ -328,6 +404,9 @@ def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
     report = evaluate(cfg, factory)
     res = report.results["sofa"]
     assert list(res) == names
+    assert res["full"]["p_high_threshold"] == 0.9  # untrained, uncalibrated: the paper's
+    assert res["full"]["p_high_threshold_source"] == "paper" and "p_high_threshold" not in res[
+        "random"]
     for name, s in res.items():
         steps = s["episodes"][0]["steps"]
         assert 1 <= len(steps) <= 3, name
