@@ -30,3 +30,19 @@ def stack_metrics(sheets: list[np.ndarray], xy_radius: float) -> tuple[float, bo
                     preserved = False
                     break
     return min_gap, preserved
+
+
+def max_edge_stretch(sheets: list[np.ndarray], triangles: np.ndarray, rest: np.ndarray) -> float:
+    """Largest relative edge elongation (length / rest length - 1) over ``sheets``.
+
+    Every sheet is a copy of the mesh ``triangles`` (F,3) with rest vertices ``rest`` (V,3) m;
+    0.1 means some edge is 10 % longer than at rest (how stiff the cloth behaved).
+    """
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    l0 = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    worst = 0.0
+    for x in sheets:
+        length = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+        worst = max(worst, float(np.max(length / l0 - 1.0)))
+    return worst
