@@ -53,13 +53,16 @@ def test_online_round_trains_on_its_failures(ti_cpu, tmp_path):
         failures_per_batch=4,
         offline_per_batch=4,
     )
-    result = online_train(start, offline, online, tmp_path, env=env)
+    result = online_train(start, offline, online, tmp_path, env=env, calibration_set=offline)
     row = result.history[0]
     assert row["retrievals"] >= 1 and row["step"] == 7 + 2
     failures = round(row["retrievals"] * (1 - row["success_rate"]))
     assert result.buffer_size == failures
     reloaded, meta = load_checkpoint(result.checkpoint, kind=ModuleKind.RETRIEVAL)
     assert meta.step == 9 and meta.extra["online_history"][0]["round"] == 1
+    # P_high's threshold is recalibrated on the held-out set after the round.
+    assert meta.calibration is not None and meta.calibration.num_samples == len(offline)
+    assert reloaded.calibration == meta.calibration
     before, _ = load_checkpoint(start, kind=ModuleKind.RETRIEVAL)
     changed = any(
         not torch.equal(a, b)
