@@ -50,6 +50,7 @@ def init(
     num_threads: int | None = None,
     offline_cache: bool = True,
     log_level: str = "warn",
+    kernel_profiler: bool = False,
 ) -> Arch:
     """Initialise (or re-initialise) the Taichi runtime and return the arch in use.
 
@@ -63,6 +64,7 @@ def init(
             most two (see :func:`default_cpu_threads`).
         offline_cache: keep compiled kernels on disk so later processes start fast.
         log_level: Taichi log level.
+        kernel_profiler: Taichi's kernel profiler (``ti.profiler``), for benchmarks.
 
     Re-initialising invalidates every Model, State and Control built before.
     """
@@ -81,6 +83,7 @@ def init(
         default_ip=ti.i32,
         # The solver unrolls its colour loop (one parallel pass per colour) on purpose.
         unrolling_limit=0,
+        kernel_profiler=bool(kernel_profiler),
     )
     if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
         num_threads = int(os.environ["TAICHI_GARMENT_THREADS"])
