@@ -47,6 +47,10 @@ class ClothMaterial:
     thickness: float = 0.004
 
     def __post_init__(self):
+        for name in ("density", "stretch_stiffness", "shear_stiffness", "bend_stiffness",
+                     "damping", "friction", "static_friction", "thickness"):
+            value = getattr(self, name)
+            _require(value is None or math.isfinite(value), f"{name} must be finite")
         _require(self.density > 0, "density must be > 0 kg/m^2")
         if self.stretch_stiffness is not None:
             _require(self.stretch_stiffness > 0, "stretch_stiffness must be > 0 N/m or None")

@@ -13,7 +13,6 @@ import taichi as ti
 from taichi_garment import colliders as _colliders
 
 vec3 = ti.math.vec3
-NEIGHBOR_CAPACITY = 32
 # Particles per block of the neighbour-list validity check (contiguous indices). Per
 # block b, boxes[DISP_LO, b]..boxes[DISP_HI, b] bound the displacements (m) since the
 # last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] the positions (m) then.
@@ -43,25 +42,53 @@ Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
 
 
 @ti.func
+def _handle_point(a, attach: ti.template(), attach_offset: ti.template(),
+                  handles: ti.template(), alpha):
+    """Where grasped particle a is (m) at the fraction ``alpha`` of the frame."""
+    k = attach[a]
+    return handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha + attach_offset[a]
+
+
+@ti.func
 def _predict(
-    i, x: ti.template(), v: ti.template(), x_prev: ti.template(), w: ti.template(),
-    props: ti.template(), enabled: ti.template(), attach: ti.template(),
-    attach_offset: ti.template(), handles: ti.template(), alpha, gravity, h,
+    i, x: ti.template(), v: ti.template(), x_prev: ti.template(), x_pred: ti.template(),
+    w: ti.template(), props: ti.template(), enabled: ti.template(), attach: ti.template(),
+    attach_offset: ti.template(), handles: ti.template(), alpha, inv_h, gravity, h,
 ):
-    """Explicit prediction x* = x + h v + h^2 g; a grasped particle follows its gripper
-    (handle interpolated by ``alpha`` in [0,1] across the frame) with infinite mass."""
+    """Explicit prediction x* = x + h v + h^2 g, kept in ``x_pred`` (m); a grasped
+    particle follows its gripper (handle interpolated by ``alpha`` in [0,1] across the
+    frame) with infinite mass and the handle's velocity."""
     x_prev[i] = x[i]
     if enabled[i] == 0:
         w[i] = 0.0
         v[i] = vec3(0.0)
     elif attach[i] >= 0:
-        k = attach[i]
-        x[i] = handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha + attach_offset[i]
+        x[i] = _handle_point(i, attach, attach_offset, handles, alpha)
+        v[i] = (x[i] - x_prev[i]) * inv_h
         w[i] = 0.0
     else:
         v[i] = v[i] + gravity * h
         x[i] = x[i] + v[i] * h
         w[i] = props[i][PROP_INV_MASS]
+    x_pred[i] = x[i]
+
+
+@ti.func
+def _tether(
+    i, x: ti.template(), w: ti.template(), tether: ti.template(), tether_length: ti.template(),
+    attach: ti.template(), attach_offset: ti.template(), handles: ti.template(), alpha,
+):
+    """Long-range attachment (Kim, Chentanez and Mueller 2012): free particle i stays
+    within its rest geodesic distance (m) of its nearest grasped particle. The anchor's
+    position comes from its handle, not from x (another thread may be moving it)."""
+    a = tether[i]
+    if a >= 0 and w[i] > 0.0:
+        xa = _handle_point(a, attach, attach_offset, handles, alpha)
+        d = x[i] - xa
+        dist = d.norm()
+        limit = tether_length[i]
+        if dist > limit:
+            x[i] = xa + d * (limit / dist)
 
 
 @ti.func
@@ -232,13 +259,16 @@ def _may_collide(
 
 
 @ti.func
-def _insert_sorted(i, j, count, nbr: ti.template(), overflow: ti.template()):
-    """Insert j into the sorted list nbr[i, :count]; returns the new count.
+def _insert_sorted(i, j, count, nbr: ti.template()):
+    """Insert j into the sorted list nbr[i, :min(count, K)]; returns the new count.
 
-    When full, the lowest indices are kept (independent of the order candidates come in).
+    Past the row capacity K only the count grows: the build reports the longest list it
+    needed and the solver builds again with longer rows (no candidate is ever dropped).
     A candidate can come twice (two runs of cells may hash to one bucket group): kept once.
     """
-    k = count
+    capacity = nbr.shape[1]
+    stored = ti.min(count, capacity)
+    k = stored
     while k > 0:
         if nbr[i, k - 1] <= j:
             break
@@ -247,18 +277,13 @@ def _insert_sorted(i, j, count, nbr: ti.template(), overflow: ti.template()):
     if k > 0:
         duplicate = nbr[i, k - 1] == j
     if not duplicate:
-        full = count == NEIGHBOR_CAPACITY
-        if full:
-            ti.atomic_add(overflow[0], 1)
-        if not (full and k == count):
-            if full:
-                count -= 1
-            m = count
+        if count < capacity:
+            m = stored
             while m > k:
                 nbr[i, m] = nbr[i, m - 1]
                 m -= 1
             nbr[i, k] = j
-            count += 1
+        count += 1
     return count
 
 
@@ -266,7 +291,7 @@ def _insert_sorted(i, j, count, nbr: ti.template(), overflow: ti.template()):
 def _scan_run(
     i, xi, ri, gi, count, first, last, margin, bucket_items: ti.template(),
     bucket_points: ti.template(), rest: ti.template(), excl_offsets: ti.template(),
-    excl_indices: ti.template(), nbr: ti.template(), overflow: ti.template(),
+    excl_indices: ti.template(), nbr: ti.template(),
 ):
     """Add the partners of i among bucket slots [first, last) to its sorted list."""
     for slot in range(first, last):
@@ -277,7 +302,7 @@ def _scan_run(
         if d.dot(d) < within * within:
             item = bucket_items[slot]
             if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets, excl_indices):
-                count = _insert_sorted(i, item[0], count, nbr, overflow)
+                count = _insert_sorted(i, item[0], count, nbr)
     return count
 
 
@@ -320,7 +345,7 @@ def _find_partners(
     i, x: ti.template(), rest: ti.template(), radius: ti.template(), garment: ti.template(),
     excl_offsets: ti.template(), excl_indices: ti.template(), bucket_start: ti.template(),
     bucket_items: ti.template(), bucket_points: ti.template(), nbr: ti.template(),
-    overflow: ti.template(), cell, margin, max_radius, mask,
+    cell, margin, max_radius, mask,
 ):
     """Fill nbr[i] with the partners of enabled particle i; returns their count.
 
@@ -350,7 +375,7 @@ def _find_partners(
                     count = _scan_run(
                         i, xi, ri, gi, count, bucket_start[b0],
                         bucket_start[b0 + run_end - cx + 1], margin, bucket_items,
-                        bucket_points, rest, excl_offsets, excl_indices, nbr, overflow,
+                        bucket_points, rest, excl_offsets, excl_indices, nbr,
                     )  # fmt: skip
                     cx = run_end + 1
     return count
@@ -390,15 +415,16 @@ def build_neighbors(
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     nbr: IArr2,
     nbr_count: IArr,
-    overflow: IArr,
+    longest: IArr,
     boxes: Vec3Arr2,
     cell: ti.f32,
     margin: ti.f32,
     max_radius: ti.f32,
 ):
-    """Spatial-hash neighbour lists: for each enabled particle i, the (up to
-    NEIGHBOR_CAPACITY) lowest-index enabled particles j that may collide with it and lie
-    within r_i + r_j + ``margin`` m; records x_build = x (N,3) m and the boxes of enabled
+    """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
+    that may collide with it and lies within r_i + r_j + ``margin`` m, in rows of
+    ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
+    lists are incomplete and the solver builds again with longer rows. Records x_build = x (N,3) m and the boxes of enabled
     positions per block of SPREAD_BLOCK particles in ``boxes`` (4, ceil(N / SPREAD_BLOCK))
     for the validity check of :func:`lists_excess`.
 
@@ -409,7 +435,7 @@ def build_neighbors(
     visited in: deterministic.
     """
     mask = bucket_start.shape[0] - 3
-    overflow[0] = 0
+    longest[0] = 0
     _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
                     bucket_points, 1.0 / cell, mask)
     for i in x:
@@ -417,9 +443,10 @@ def build_neighbors(
         count = 0
         if enabled[i] != 0:
             count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
-                                   bucket_start, bucket_items, bucket_points, nbr, overflow,
+                                   bucket_start, bucket_items, bucket_points, nbr,
                                    cell, margin, max_radius, mask)
-        nbr_count[i] = count
+            ti.atomic_max(longest[0], count)
+        nbr_count[i] = ti.min(count, nbr.shape[1])
     _measure_positions(x, enabled, boxes)
 
 
@@ -554,15 +581,15 @@ def _collide(
 @ti.func
 def _begin_iteration(
     i, it: ti.template(), contact_from: ti.template(), x: ti.template(), v: ti.template(),
-    x_prev: ti.template(), w: ti.template(), dx: ti.template(), props: ti.template(),
-    enabled: ti.template(), attach: ti.template(), attach_offset: ti.template(),
-    handles: ti.template(), alpha, gravity, h,
+    x_prev: ti.template(), x_pred: ti.template(), w: ti.template(), dx: ti.template(),
+    props: ti.template(), enabled: ti.template(), attach: ti.template(),
+    attach_offset: ti.template(), handles: ti.template(), alpha, inv_h, gravity, h,
 ):
     """Particle i's share of an iteration start: the prediction in the first iteration,
     else the contact correction (m) of the previous iteration's Jacobi pass, if it had one."""
     if ti.static(it == 0):
-        _predict(i, x, v, x_prev, w, props, enabled, attach, attach_offset, handles,
-                 alpha, gravity, h)
+        _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset, handles,
+                 alpha, inv_h, gravity, h)
     elif ti.static(it - 1 >= contact_from):
         x[i] = x[i] + dx[i]
 
@@ -570,17 +597,23 @@ def _begin_iteration(
 @ti.func
 def _finish_particle(
     i, with_contact: ti.template(), correction, x: ti.template(), v: ti.template(),
-    x_prev: ti.template(), w: ti.template(), props: ti.template(), ops: ti.template(),
-    prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(), coll_i: ti.template(),
-    coll_f: ti.template(), num_colliders, inv_h,
+    x_prev: ti.template(), x_pred: ti.template(), w: ti.template(), props: ti.template(),
+    ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
+    coll_i: ti.template(), coll_f: ti.template(), num_colliders, inv_h,
 ):
-    """Last contact ``correction`` (m), collider push-out with friction,
-    v = (x - x_prev) / h."""
+    """Last contact ``correction`` (m), collider push-out with friction, then
+    v = v* + (x - x*) / h from the predicted velocity and position.
+
+    Why not v = (x - x_prev) / h: the float32 rounding of x (~1e-7 m at 1 m) divided by
+    a small h (1e-4 s) is a velocity error (~1e-3 m/s) per substep, biased by the rounding
+    direction, that grew with the substep count (free fall lagged 96 mm after 0.5 s at 100
+    substeps). The corrections x - x* are small numbers; a free particle's velocity is
+    then exact."""
     if ti.static(with_contact):
         x[i] = x[i] + correction
     _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
              num_colliders)
-    v[i] = (x[i] - x_prev[i]) * inv_h
+    v[i] = v[i] + (x[i] - x_pred[i]) * inv_h
 
 
 @ti.func
@@ -602,6 +635,7 @@ def substep_colored(
     x: Vec3Arr,
     v: Vec3Arr,
     x_prev: Vec3Arr,
+    x_pred: Vec3Arr,
     w: FArr,
     dx: Vec3Arr,
     lam: FArr,
@@ -610,6 +644,8 @@ def substep_colored(
     attach: IArr,
     attach_offset: Vec3Arr,
     handles: Vec3Arr2,
+    tether: IArr,
+    tether_length: FArr,
     pairs: IVec2Arr,
     params: Vec3Arr,
     color_offsets: IArr,
@@ -647,16 +683,19 @@ def substep_colored(
     for it in ti.static(range(iterations)):
         if ti.static(it == 0 or it - 1 >= contact_from):
             for i in x:
-                _begin_iteration(i, it, contact_from, x, v, x_prev, w, dx, props, enabled,
-                                 attach, attach_offset, handles, alpha, gravity, h)
+                _begin_iteration(i, it, contact_from, x, v, x_prev, x_pred, w, dx, props,
+                                 enabled, attach, attach_offset, handles, alpha, inv_h,
+                                 gravity, h)
         for c in ti.static(range(num_colors)):
             for s in range(color_offsets[c], color_offsets[c + 1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+        for i in x:
+            _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         if ti.static(it >= contact_from):
             _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
     for i in x:
-        _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, w, props, ops,
-                         prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
+        _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
+                         ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
 
 
 @ti.func
@@ -676,6 +715,7 @@ def substep_partitioned(
     x: Vec3Arr,
     v: Vec3Arr,
     x_prev: Vec3Arr,
+    x_pred: Vec3Arr,
     w: FArr,
     x_seen: Vec3Arr,
     lam: FArr,
@@ -684,6 +724,8 @@ def substep_partitioned(
     attach: IArr,
     attach_offset: Vec3Arr,
     handles: Vec3Arr2,
+    tether: IArr,
+    tether_length: FArr,
     pairs: IVec2Arr,
     params: Vec3Arr,
     blocks: IVec2Arr,
@@ -736,13 +778,15 @@ def substep_partitioned(
             b = t // CHUNK
             for i in range(blocks[b][0], blocks[b + 1][0]):
                 if ti.static(it == 0):
-                    _predict(i, x, v, x_prev, w, props, enabled, attach, attach_offset, handles,
-                             alpha, gravity, h)
+                    _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset,
+                             handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
                     x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr,
                                                       nbr_count, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+            for i in range(blocks[b][0], blocks[b + 1][0]):
+                _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         ti.loop_config(serialize=True)
         for _ in range(1):
             for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
@@ -761,8 +805,9 @@ def substep_partitioned(
             if ti.static(contact_from < iterations):
                 corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
                                            relaxation)
-            _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, w, props, ops,
-                             prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
+            _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred, w,
+                             props, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders,
+                             inv_h)
             if ti.static(contact_from < iterations):
                 lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
         boxes[DISP_LO, b] = lo

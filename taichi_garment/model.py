@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 
 import numpy as np
 import taichi as ti
@@ -34,6 +35,13 @@ def _ndarray(values: np.ndarray, dtype, vec: int | None = None):
 
 
 _NP = {ti.f32: np.float32, ti.i32: np.int32}
+
+
+def _positive_finite(value, what: str) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{what} must be a positive finite number, got {value}")
+    return value
 
 
 class Model:
@@ -78,6 +86,17 @@ class Model:
         self.num_springs = data.num_springs
         self.gravity = tuple(float(g) for g in data.gravity)
         self.max_contact_radius = float(data.contact_radius.max())
+        # The springs as a graph (rest lengths m) for the long-range attachments: with the
+        # shear and bend springs beside the edges, path lengths follow the rest surface
+        # much closer than edge paths alone (which zig-zag: up to ~8% longer on a grid).
+        from scipy.sparse import coo_matrix
+
+        pairs = data.spring_pairs.astype(np.int64)
+        self.spring_graph = coo_matrix(
+            (data.spring_rest_length.astype(np.float64), (pairs[:, 0], pairs[:, 1])),
+            shape=(n, n),
+        ).tocsr()
+        """Spring rest lengths [m] as a sparse (N, N) matrix."""
 
     # Convenience views of the host data -------------------------------------------------
     @property
@@ -180,8 +199,16 @@ class Control:
         self.garment_enabled = np.ones(model.num_garments, dtype=bool)
         self.grippers: list[Gripper] = []
         self.enabled_version = 0
+        self.tether = np.full(n, -1, dtype=np.int32)
+        self.tether_length = np.zeros(n, dtype=np.float32)
         self.attach_d = ti.ndarray(ti.i32, shape=n)
         self.attach_offset_d = ti.ndarray(ti.math.vec3, shape=n)
+        # Long-range attachments: anchor (a grasped particle, -1: none) and rest geodesic
+        # distance to it [m] per particle; no_tether_d: all -1 (attachments off).
+        self.tether_d = ti.ndarray(ti.i32, shape=n)
+        self.tether_length_d = ti.ndarray(ti.f32, shape=n)
+        self.no_tether_d = ti.ndarray(ti.i32, shape=n)
+        self.no_tether_d.fill(-1)
         self.enabled_d = ti.ndarray(ti.i32, shape=n)
         self.handle_d = ti.ndarray(ti.math.vec3, shape=(2, MAX_GRIPPERS))
         self._dirty = True
@@ -197,8 +224,9 @@ class Control:
     def add_gripper(self, position=(0.0, 0.0, 0.0), speed: float = 0.3) -> Gripper:
         if len(self.grippers) >= MAX_GRIPPERS:
             raise ValueError(f"at most {MAX_GRIPPERS} grippers")
-        if speed <= 0:
-            raise ValueError("gripper speed must be > 0 m/s")
+        speed = _positive_finite(speed, "gripper speed (m/s)")
+        if not np.all(np.isfinite(np.asarray(position, dtype=np.float64))):
+            raise ValueError("gripper position must be finite")
         g = Gripper(len(self.grippers), np.asarray(position, dtype=np.float64).copy(), [], speed)
         self.grippers.append(g)
         return g
@@ -208,9 +236,10 @@ class Control:
 
         The handle jumps to ``point``. Returns the attached particle indices.
         """
-        if radius <= 0:
-            raise ValueError("grasp radius must be > 0 m")
+        radius = _positive_finite(radius, "grasp radius (m)")
         point = np.asarray(point, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(point)):
+            raise ValueError("grasp point must be finite")
         x = state.positions().astype(np.float64)
         enabled = self.garment_enabled[self.model.data.particle_garment]
         near = np.flatnonzero((np.linalg.norm(x - point, axis=1) <= radius) & enabled)
@@ -239,9 +268,7 @@ class Control:
         if not np.all(np.isfinite(wp)):
             raise ValueError("waypoints must be finite")
         if speed is not None:
-            if speed <= 0:
-                raise ValueError("gripper speed must be > 0 m/s")
-            gripper.speed = float(speed)
+            gripper.speed = _positive_finite(speed, "gripper speed (m/s)")
         gripper.waypoints.extend(p.copy() for p in wp)
 
     def held_particles(self, gripper: Gripper) -> np.ndarray:
@@ -270,11 +297,33 @@ class Control:
         """Refresh the device copies of the attachment and enable masks if they changed."""
         if not self._dirty:
             return
+        self._update_tethers()
         self.attach_d.from_numpy(self.attach)
         self.attach_offset_d.from_numpy(self.attach_offset)
+        self.tether_d.from_numpy(self.tether)
+        self.tether_length_d.from_numpy(self.tether_length)
         enabled = self.garment_enabled[self.model.data.particle_garment].astype(np.int32)
         self.enabled_d.from_numpy(enabled)
         self._dirty = False
+
+    def _update_tethers(self) -> None:
+        """Anchor every free particle of a garment with grasped particles to its nearest
+        grasped particle along the rest surface (Dijkstra over the springs' rest lengths),
+        at that distance [m]: the farthest it may get from the anchor unstretched."""
+        from scipy.sparse.csgraph import dijkstra
+
+        self.tether[:] = -1
+        self.tether_length[:] = 0.0
+        held = np.flatnonzero(self.attach >= 0)
+        if held.size == 0:
+            return
+        dist, _, source = dijkstra(
+            self.model.spring_graph, directed=False, indices=held, min_only=True,
+            return_predecessors=True,
+        )  # fmt: skip
+        reached = np.isfinite(dist) & (self.attach < 0)
+        self.tether[reached] = source[reached]
+        self.tether_length[reached] = dist[reached]
 
     # Snapshots --------------------------------------------------------------------------
     def snapshot(self) -> dict:

@@ -10,7 +10,10 @@ Many small substeps with few iterations converge stiff cloth faster than few sub
 with many iterations, at the same cost. Each substep is one kernel launch.
 
 Cloth contact reads neighbour lists built with a margin and rebuilt only when particles
-near each other may have closed in by more than it (see :func:`kernels.lists_excess`).
+near each other may have closed in by more than it (see :func:`kernels.lists_excess`);
+the lists grow to hold every candidate, never drop one. A grasp adds long-range
+attachments (tethers to the grasped particles at their rest geodesic distance), which
+bound the stretch of a lifted garment.
 """
 
 from __future__ import annotations
@@ -98,6 +101,8 @@ class SolverConfig:
         contact_margin: m, extra reach of the neighbour lists; they are rebuilt whenever
             particles near each other may have closed in by more.
         contact_relaxation: over-relaxation of the averaged Jacobi contact pass.
+        long_range_attachments: tether the free particles of a grasped garment to the
+            grasped particles at their rest geodesic distance (bounds stretch).
         max_speed: m/s; a faster particle raises :class:`SimulationDiverged`.
         check_divergence: measure NaN and speed after every frame (one small readback).
         spring_schedule: :class:`SpringSchedule` (or its value as a string).
@@ -109,6 +114,7 @@ class SolverConfig:
     contact_iterations: int | None = None
     contact_margin: float = 0.006
     contact_relaxation: float = 1.0
+    long_range_attachments: bool = True
     max_speed: float = 40.0
     check_divergence: bool = True
     spring_schedule: SpringSchedule = SpringSchedule.AUTO
@@ -156,6 +162,7 @@ class Solver:
         n = model.num_particles
         self.step_count = 0
         self._x_prev = ti.ndarray(ti.math.vec3, shape=n)
+        self._x_pred = ti.ndarray(ti.math.vec3, shape=n)
         self._x_build = ti.ndarray(ti.math.vec3, shape=n)
         self._w = ti.ndarray(ti.f32, shape=n)
         # COLORED: the contact corrections (m); PARTITIONED: the positions (m) its folded
@@ -167,9 +174,9 @@ class Solver:
         self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 2)
         self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
-        self._nbr = ti.ndarray(ti.i32, shape=(n, kernels.NEIGHBOR_CAPACITY))
+        self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
-        self._overflow = ti.ndarray(ti.i32, shape=1)
+        self._longest = ti.ndarray(ti.i32, shape=1)
         blocks = (n + kernels.SPREAD_BLOCK - 1) // kernels.SPREAD_BLOCK
         self._boxes = ti.ndarray(ti.math.vec3, shape=(4, blocks))
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
@@ -179,6 +186,7 @@ class Solver:
         reach = 2.0 * model.max_contact_radius + self.config.contact_margin
         self._cell = reach * (1.0 + 1e-4)
         self.neighbor_builds = 0
+        self.stats = ContactStats()
         self._built_for = None
         self._substep_partitioned = _Launcher(kernels.substep_partitioned)
         self._substep_colored = _Launcher(kernels.substep_colored)
@@ -217,6 +225,9 @@ class Solver:
         model.check()
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        for what, obj in (("state_in", state_in), ("state_out", state_out), ("control", control)):
+            if obj.model is not model:
+                raise ValueError(f"{what} belongs to another Model than this Solver's")
         if state_out is not state_in:
             state_out.assign(state_in)
         cfg = self.config
@@ -238,6 +249,7 @@ class Solver:
         if cfg.cloth_contact:
             contact_from -= cfg.contact_iterations or cfg.iterations
         partitioned = self.schedule is SpringSchedule.PARTITIONED
+        tether = control.tether_d if cfg.long_range_attachments else control.no_tether_d
         contact = 2.0 * model.max_contact_radius
         excess = 0.0
         for sub in range(cfg.substeps):
@@ -255,9 +267,10 @@ class Solver:
             alpha = (sub + 1) / cfg.substeps
             if partitioned:
                 excess = self._substep_partitioned(
-                    cfg.iterations, contact_from, x, v, self._x_prev, self._w, self._dx,
-                    self._lam, self._props, control.enabled_d, control.attach_d,
-                    control.attach_offset_d, control.handle_d, self._pairs, self._params,
+                    cfg.iterations, contact_from, x, v, self._x_prev, self._x_pred, self._w,
+                    self._dx, self._lam, self._props, control.enabled_d, control.attach_d,
+                    control.attach_offset_d, control.handle_d, tether,
+                    control.tether_length_d, self._pairs, self._params,
                     self._blocks, self._nbr, self._nbr_count, self._x_build, self._boxes,
                     *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
                     cfg.contact_relaxation, cfg.contact_margin, contact,
@@ -265,9 +278,9 @@ class Solver:
             else:
                 self._substep_colored(
                     self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
-                    self._w, self._dx, self._lam, self._props, control.enabled_d,
-                    control.attach_d, control.attach_offset_d, control.handle_d,
-                    model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
+                    self._x_pred, self._w, self._dx, self._lam, self._props,
+                    control.enabled_d, control.attach_d, control.attach_offset_d,
+                    control.handle_d, tether, control.tether_length_d, model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
                     self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
                     alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
                 )  # fmt: skip
@@ -276,15 +289,25 @@ class Solver:
             self._check_divergence(state_out, control)
 
     def _build_neighbors(self, x, control: Control) -> None:
+        """Build the neighbour lists; while a list did not fit its row, grow the rows
+        and build again (the kernel counts what each list needed)."""
         m = self.model
-        self._build(
-            x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
-            m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-            self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
-            self._overflow, self._boxes, self._cell, self.config.contact_margin,
-            m.max_contact_radius,
-        )  # fmt: skip
+        while True:
+            self._build(
+                x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
+                m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
+                self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
+                self._longest, self._boxes, self._cell, self.config.contact_margin,
+                m.max_contact_radius,
+            )  # fmt: skip
+            longest = int(self._longest.to_numpy()[0])
+            self.stats.longest_list = max(self.stats.longest_list, longest)
+            if longest <= self._nbr.shape[1]:
+                break
+            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
+            self.stats.regrowths += 1
         self.neighbor_builds += 1
+        self.stats.builds += 1
 
     def _check_divergence(self, state: State, control: Control) -> None:
         self._measure_particles(
@@ -303,8 +326,13 @@ class Solver:
                 )  # fmt: skip
 
     def neighbor_overflow(self) -> int:
-        """Candidates dropped at the last neighbour build (lists are capped)."""
-        return int(self._overflow.to_numpy()[0])
+        """Contact candidates dropped at the last neighbour build: always 0 (the lists grow
+        to hold every candidate); kept for the benchmarks' reports."""
+        return 0
+
+    def contact_pairs(self) -> int:
+        """Particle pairs (each counted from both ends) in the current neighbour lists."""
+        return int(self._nbr_count.to_numpy().sum())
 
     def max_speeds(self, state: State, control: Control) -> np.ndarray:
         """(G,) max particle speed per garment, m/s."""
@@ -324,6 +352,31 @@ class Solver:
         control.restore(snap.control)
         self.step_count = snap.step_count
         self._built_for = None
+
+
+#: Neighbour slots per particle to start with; rows grow when a list needs more.
+INITIAL_NEIGHBOR_CAPACITY = 32
+
+
+@dataclasses.dataclass
+class ContactStats:
+    """Counters of the cloth-contact neighbour lists since the Solver was made.
+
+    Attributes:
+        builds: list builds.
+        regrowths: builds redone because a list was longer than its row (the rows then
+            grew: no candidate is ever dropped).
+        longest_list: the most partners one particle had.
+    """
+
+    builds: int = 0
+    regrowths: int = 0
+    longest_list: int = 0
+
+
+def _grown(needed: int) -> int:
+    """Row capacity for ``needed`` items with room to spare (a power of two >= 5/4 of it)."""
+    return 1 << int(math.ceil(math.log2(max(needed, 1) * 1.25)))
 
 
 BLOCKS_PER_THREAD = 4
@@ -373,5 +426,5 @@ def partition_springs(
 
 
 __all__ = [
-    "MAX_GRIPPERS", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule",
+    "MAX_GRIPPERS", "ContactStats", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule",
 ]  # fmt: skip

@@ -1,0 +1,156 @@
+"""Crossing diagnostics, complete contact lists, stretch, free fall and input checks."""
+
+import numpy as np
+import pytest
+from physics_helpers import grid_cloth, run
+
+import taichi_garment as tg
+from taichi_garment.colliders import Collider, Plane
+from taichi_garment.diagnostics import count_crossings, model_crossings
+from taichi_garment.solver import Solver, SolverConfig
+
+G = 9.81
+
+
+def _two_triangles(offset):
+    """Triangle A in the z = 0 plane and triangle B standing across it, B's vertical edge
+    shifted by ``offset`` (m) along x."""
+    x = np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2 + offset, 0.2, -0.5], [0.2 + offset, 0.2, 0.5],
+         [0.2 + offset, 2.0, 0.0]], dtype=np.float64,
+    )  # fmt: skip
+    tris = np.array([[0, 1, 2], [3, 4, 5]])
+    return x, tris
+
+
+def test_crossing_count_finds_a_known_crossing_and_nothing_in_a_clean_stack():
+    x, tris = _two_triangles(0.0)
+    c = count_crossings(x, tris, np.array([0, 0, 0, 1, 1, 1]))
+    # Two intersecting triangles: B's edge (3,4) pierces A and A's edge (1,2) pierces B.
+    assert c.count == 2 and c.between_garments == 2
+    assert {tuple(e) for e in c.edges} == {(1, 2), (3, 4)}
+    x_far, _ = _two_triangles(5.0)
+    assert count_crossings(x_far, tris).count == 0
+    v0, f0 = grid_cloth(10, 0.3)
+    v1, f1 = grid_cloth(10, 0.3, origin=(0.05, 0.02, 0.004))
+    stack = np.concatenate([v0, v1])
+    faces = np.concatenate([f0, f1 + len(v0)])
+    assert count_crossings(stack, faces).count == 0
+    # Push one vertex of the upper sheet through the lower one: its edges now cross.
+    stack[len(v0) + 44, 2] = -0.004
+    assert count_crossings(stack, faces).count > 0
+
+
+def test_disabled_garments_are_not_counted():
+    x, tris = _two_triangles(0.0)
+    enabled = np.array([True, True, True, False, False, False])
+    assert count_crossings(x, tris, enabled=enabled).count == 0
+
+
+def test_free_fall_error_is_the_integrators_lag_and_shrinks_with_substeps(ti_cpu):
+    errors = []
+    for substeps in (10, 40, 100):
+        b = tg.ModelBuilder()
+        v, f = grid_cloth(6, 0.2, origin=(0, 0, 1.0))
+        b.add_cloth(v, f)
+        model = b.finalize()
+        state, control = model.state(), model.control()
+        run(Solver(model, SolverConfig(substeps=substeps)), state, control, 30)
+        t = 0.5
+        drop = 1.0 - state.positions()[:, 2].astype(np.float64)
+        lag = G * (1 / 60 / substeps) * t / 2  # semi-implicit Euler: g h t / 2
+        error = np.abs(drop - G * t * t / 2).max()
+        assert error <= lag * 1.05 + 2e-5, (substeps, error, lag)
+        errors.append(error)
+    assert errors[0] > errors[1] > errors[2]
+
+
+def _corner_lift(long_range: bool) -> float:
+    n = 25
+    v, f = grid_cloth(n, 0.5, origin=(0, 0, 0.01))
+    b = tg.ModelBuilder()
+    b.add_cloth(v, f)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model, SolverConfig(long_range_attachments=long_range))
+    g = control.add_gripper(speed=0.5)
+    control.grasp(g, state, v[0], radius=1e-3)
+    control.move_to(g, v[0] + (0, 0, 0.8))
+    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    run(solver, state, control, 150)
+    x = state.positions()
+    return float((np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1) / rest).max() - 1)
+
+
+def test_long_range_attachments_bound_the_stretch_of_a_corner_lift(ti_cpu):
+    free, tethered = _corner_lift(False), _corner_lift(True)
+    # Measured: 21.7% without, 8.0% with (the issue's target of 5% is not met yet).
+    assert free > 0.15
+    assert tethered < 0.10
+    assert tethered < 0.5 * free
+
+
+def test_neighbour_lists_grow_instead_of_dropping(ti_cpu):
+    # A dense crumple: many partners per particle, more than the initial rows hold.
+    rng = np.random.default_rng(0)
+    v, f = grid_cloth(20, 0.4)
+    v = v * 0.15 + rng.normal(0, 0.004, v.shape) + (0, 0, 0.05)
+    b = tg.ModelBuilder()
+    b.add_cloth(v, f, rest_vertices=grid_cloth(20, 0.4)[0])
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 2)
+    assert solver.stats.longest_list > 32 and solver.stats.regrowths >= 1
+    assert solver.neighbor_overflow() == 0
+
+
+def test_state_or_control_of_another_model_is_refused(ti_cpu):
+    def model_of(n):
+        b = tg.ModelBuilder()
+        b.add_cloth(*grid_cloth(n, 0.2))
+        return b.finalize()
+
+    big, small = model_of(20), model_of(6)
+    solver = Solver(big)
+    with pytest.raises(ValueError, match="another Model"):
+        solver.step(small.state(), small.state(), big.control(), 1 / 60)
+    with pytest.raises(ValueError, match="another Model"):
+        state = big.state()
+        solver.step(state, state, small.control(), 1 / 60)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 0.0, -1.0])
+def test_gripper_speed_and_grasp_radius_must_be_positive_and_finite(ti_cpu, bad):
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(6, 0.2))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    with pytest.raises(ValueError, match="speed"):
+        control.add_gripper(speed=bad)
+    g = control.add_gripper()
+    with pytest.raises(ValueError, match="radius"):
+        control.grasp(g, state, (0, 0, 0), radius=bad)
+    with pytest.raises(ValueError, match="speed"):
+        control.move_to(g, (0, 0, 1), speed=bad)
+
+
+@pytest.mark.parametrize("field", ["density", "thickness", "friction", "damping"])
+def test_material_values_must_be_finite(field):
+    with pytest.raises(ValueError, match=field):
+        tg.ClothMaterial(**{field: float("inf")})
+    with pytest.raises(ValueError, match=field):
+        tg.ClothMaterial(**{field: float("nan")})
+
+
+def test_model_crossings_of_a_settled_two_sheet_drop_is_zero(ti_cpu):
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.03)))
+    b.add_cloth(*grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.1)))
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    run(Solver(model), state, control, 40)
+    assert model_crossings(model, state.positions()).count == 0
