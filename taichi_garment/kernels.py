@@ -259,32 +259,37 @@ def _may_collide(
 
 
 @ti.func
-def _insert_sorted(i, j, count, nbr: ti.template()):
-    """Insert j into the sorted list nbr[i, :min(count, K)]; returns the new count.
+def _append(i, j, count, nbr: ti.template()):
+    """Append j to the row nbr[i]; returns the new count. Past the row capacity K only
+    the count grows: the build reports the longest list it needed and the solver builds
+    again with longer rows (no candidate is ever dropped)."""
+    if count < nbr.shape[1]:
+        nbr[i, count] = j
+    return count + 1
 
-    Past the row capacity K only the count grows: the build reports the longest list it
-    needed and the solver builds again with longer rows (no candidate is ever dropped).
-    A candidate can come twice (two runs of cells may hash to one bucket group): kept once.
-    """
-    capacity = nbr.shape[1]
-    stored = ti.min(count, capacity)
-    k = stored
-    while k > 0:
-        if nbr[i, k - 1] <= j:
-            break
-        k -= 1
-    duplicate = False
-    if k > 0:
-        duplicate = nbr[i, k - 1] == j
-    if not duplicate:
-        if count < capacity:
-            m = stored
-            while m > k:
-                nbr[i, m] = nbr[i, m - 1]
-                m -= 1
-            nbr[i, k] = j
-        count += 1
-    return count
+
+@ti.func
+def _sort_row(i, count, nbr: ti.template()):
+    """Sort nbr[i, :count] (Shell sort, gaps 13, 4, 1: a few hundred steps for a row of
+    ~80, where inserting each candidate in order cost ~K^2/4) and drop repeats (a
+    candidate comes twice when two runs of cells hash to one bucket group); returns the
+    new count. Sorted rows make the contact sums independent of when a list was built."""
+    for g in ti.static([13, 4, 1]):
+        for k in range(g, count):
+            item = nbr[i, k]
+            m = k
+            while m >= g:
+                if nbr[i, m - g] <= item:
+                    break
+                nbr[i, m] = nbr[i, m - g]
+                m -= g
+            nbr[i, m] = item
+    kept = ti.min(count, 1)
+    for k in range(1, count):
+        if nbr[i, k] != nbr[i, kept - 1]:
+            nbr[i, kept] = nbr[i, k]
+            kept += 1
+    return kept
 
 
 @ti.func
@@ -302,7 +307,7 @@ def _scan_run(
         if d.dot(d) < within * within:
             item = bucket_items[slot]
             if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets, excl_indices):
-                count = _insert_sorted(i, item[0], count, nbr)
+                count = _append(i, item[0], count, nbr)
     return count
 
 
@@ -446,6 +451,8 @@ def build_neighbors(
                                    bucket_start, bucket_items, bucket_points, nbr,
                                    cell, margin, max_radius, mask)
             ti.atomic_max(longest[0], count)
+            if count <= nbr.shape[1]:
+                count = _sort_row(i, count, nbr)
         nbr_count[i] = ti.min(count, nbr.shape[1])
     _measure_positions(x, enabled, boxes)
 
