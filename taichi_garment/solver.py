@@ -108,8 +108,12 @@ class SolverConfig:
         spring_schedule: :class:`SpringSchedule` (or its value as a string).
     """
 
-    substeps: int = 10
-    iterations: int = 2
+    # 40 x 1, not 10 x 2 (Macklin et al.'s small steps): at 10 x 2 each of the 9 garment
+    # categories dropped at 90 deg on a plane ended with 43-272 crossing edges (a
+    # particle moved through another layer within one substep), at 40 x 1 with none, for
+    # about the same cost per simulated second (builds, not substeps, dominated).
+    substeps: int = 40
+    iterations: int = 1
     cloth_contact: bool = True
     contact_iterations: int | None = None
     contact_margin: float = 0.006

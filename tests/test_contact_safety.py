@@ -85,10 +85,9 @@ def _corner_lift(long_range: bool) -> float:
 
 def test_long_range_attachments_bound_the_stretch_of_a_corner_lift(ti_cpu):
     free, tethered = _corner_lift(False), _corner_lift(True)
-    # Measured: 21.7% without, 8.0% with (the target of 5% is not met yet).
-    assert free > 0.15
-    assert tethered < 0.10
-    assert tethered < 0.5 * free
+    # Measured at the default 40 x 1 substeps: 5.7% without, 2.2% with.
+    assert tethered < 0.05
+    assert tethered < 0.6 * free
 
 
 def test_neighbour_lists_grow_instead_of_dropping(ti_cpu):
