@@ -56,6 +56,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     import matplotlib.pyplot as plt
 
     from scenes.observe import observe, render_scene
+    from taichi_garment.diagnostics import model_crossings
     from taichi_garment.viz import garment_colors, save_png, shade
 
     out.mkdir(parents=True, exist_ok=True)
@@ -110,6 +111,8 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     plt.close(fig)
 
     offsets = model.particle_offsets
+    # Edges piercing triangles: 0 means no garment went through another or itself.
+    crossings = model_crossings(model, pile.positions(), pile.control.garment_enabled)
     summary = dict(
         scene=cfg.name,
         seed=pile.seed,
@@ -121,6 +124,10 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
         settle_time_s=round(float(pile.sim_time), 3),
         build_wall_s=round(float(pile.wall_time), 2),
         attempts=int(pile.attempts),
+        crossing_edges=crossings.count,
+        crossing_edges_between_garments=crossings.between_garments,
+        neighbor_builds=int(pile.solver.neighbor_builds),
+        dropped_contact_candidates=pile.solver.neighbor_overflow(),
         visible_garment_points=int(cloud.num_visible),
         point_cloud_padded=bool(cloud.padded),
         usd_frames=len(frames),
@@ -206,7 +213,8 @@ def _build(args, stage) -> int:
     print(
         f"{args.scene} seed {args.seed}: {len(summary['garments'])} garments ({cats}), "
         f"{summary['particles']} particles, settled in {summary['settle_time_s']} s simulated, "
-        f"{summary['total_wall_s']} s wall"
+        f"{summary['total_wall_s']} s wall; {summary['crossing_edges']} crossing edges "
+        f"({summary['crossing_edges_between_garments']} between garments)"
     )
     for name in summary["files"]:
         print(f"  wrote {out / name}")

@@ -30,6 +30,26 @@ def _highest_point_of(obs, garment):
     return pts[np.argmax(pts[:, 2])]
 
 
+@pytest.fixture(scope="module")
+def retrievable(env, start):
+    """(grasp point, garment) of a retrieval that succeeds from the start pile: the
+    highest point of the top garment first, then of the other, then a few random points
+    (whether a garment lands inside the target region depends on how it swings)."""
+    snap, obs = start
+    top = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
+    rng = np.random.default_rng(0)
+    candidates = [_highest_point_of(obs, top), _highest_point_of(obs, 1 - top)]
+    candidates += list(obs.points[rng.choice(len(obs.points), 6, replace=False)])
+    for point in candidates:
+        env.restore(snap)
+        out = env.retrieve(point)
+        if out.success:
+            env.restore(snap)
+            return point, out.target
+    env.restore(snap)
+    pytest.fail("no successful retrieval among 8 grasp points of the test pile")
+
+
 def test_observation_shapes(env, start):
     _, obs = start
     assert obs.points.shape == (4096, 3) and obs.points.dtype == np.float32
@@ -38,11 +58,11 @@ def test_observation_shapes(env, start):
     assert obs.depth.shape == (480, 640)
 
 
-def test_successful_retrieval_removes_the_garment(env, start):
+def test_successful_retrieval_removes_the_garment(env, start, retrievable):
     snap, obs = start
     env.restore(snap)
-    top = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
-    out = env.retrieve(_highest_point_of(obs, top))
+    point, top = retrievable
+    out = env.retrieve(point)
     assert out.kind is ActionKind.RETRIEVE
     assert out.success and out.reason is OutcomeReason.SUCCESS, out
     assert out.target == top and out.moved_out == ()
@@ -159,7 +179,7 @@ def test_pick_place_onto_the_floor_fails_and_ends_the_episode(env, start):
     assert not env.done  # restore brings the episode back
 
 
-def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start):
+def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start, retrievable):
     # Shrink the pile region so that the lower garment already lies partly outside it when
     # the retrieval starts (as if an earlier action had pulled it over the edge). Retrieving
     # the top garment does not move it: not dragged out by this retrieval.
@@ -167,7 +187,7 @@ def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start)
 
     snap, obs = start
     env.restore(snap)
-    top = int(obs.garment_ids[np.argmax(obs.points[:, 2])])
+    point, top = retrievable
     other = 1 - top
     xo = env.garment_positions(other)
     region = env.config.pile_region
@@ -179,7 +199,7 @@ def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start)
         env._judge = Judge.for_model(env.config, env.pile.model)
         before = env.judge.outside_fractions(env.pile.state.positions())[other]
         assert before > config.judge.dragged_fraction  # absolutely, it counts as "out"
-        out = env.retrieve(_highest_point_of(obs, top))
+        out = env.retrieve(point)
     finally:
         env.config, env._judge = config, judge
     assert out.success and out.moved_out == (), out

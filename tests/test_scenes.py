@@ -147,7 +147,14 @@ def test_outputs_usd_round_trip(piles, tmp_path):
     data = np.load(tmp_path / "pointcloud.npz")
     assert data["points"].shape == (4096, 3) and data["points"].dtype == np.float32
     assert data["depth"].shape == (512, 512)
-    assert json.loads((tmp_path / "summary.json").read_text())["particles"] == summary["particles"]
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["particles"] == summary["particles"]
+    # The summary reports crossings from the exact edge-triangle test of the pile it wrote.
+    from taichi_garment.diagnostics import model_crossings
+
+    expected = model_crossings(pile.model, pile.positions(), pile.control.garment_enabled)
+    assert written["crossing_edges"] == expected.count
+    assert written["dropped_contact_candidates"] == 0
     for png in ("rgb.png", "depth.png", "pointcloud.png"):
         assert (tmp_path / png).stat().st_size > 1000
 

@@ -1,0 +1,143 @@
+"""Retrieval from the scenes' default piles: the work the engine exists for.
+
+    python benchmarks/retrieval.py                       # washer, sofa, basket; seed 3
+    python benchmarks/retrieval.py --scenes washer --attempts 5 --json
+    python benchmarks/retrieval.py --profile             # + share of time per kernel group
+
+Per scene (scene defaults: garment count, resolution, solver): the pile of ``--seed`` is
+built and settled, then ``--attempts`` retrievals at random visible points are run from one
+snapshot of it (restored before each). Printed per scene: particles, wall s and simulated s
+per attempt (min / median), their ratio (1.0 is real time), neighbour-list builds per frame,
+dropped contact candidates, edge-triangle crossings (diagnostics.model_crossings) in the
+settled pile and after each attempt, and with ``--profile`` the share of kernel time per
+group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times).
+Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+
+
+def _kernel_shares() -> dict[str, float]:
+    """Kernel time per group since the last call (fractions), from Taichi's profiler."""
+    import taichi as ti
+
+    prog = ti.lang.impl.get_runtime().prog
+    prog.sync_kernel_profiler()
+    prog.update_kernel_profiler()
+    totals: dict[str, float] = {}
+    for record in prog.get_kernel_profiler_records():
+        name = record.name
+        group = next(
+            (g for g in ("substep", "build_neighbors", "lists_excess", "measure_particles")
+             if name.startswith(g)), "other (copies, camera)",
+        )  # fmt: skip
+        totals[group] = totals.get(group, 0.0) + record.kernel_time
+    ti.profiler.clear_kernel_profiler_info()
+    whole = sum(totals.values()) or 1.0
+    return {k: v / whole for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}
+
+
+def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
+    from scenes.env import GarmentPileEnv
+    from scenes.pile import FRAME_DT
+    from taichi_garment.diagnostics import model_crossings
+
+    t0 = time.perf_counter()
+    env = GarmentPileEnv(scene, seed=seed)
+    obs = env.reset()
+    pile = env.pile
+    model, solver = pile.model, pile.solver
+    log(f"{scene}: pile of {pile.num_garments} garments, {model.num_particles} particles "
+        f"built in {time.perf_counter() - t0:.1f} s")
+    before = model_crossings(model, pile.positions(), pile.control.garment_enabled)
+    snap = env.snapshot()
+    rng = np.random.default_rng(seed)
+    points = obs.points[rng.choice(len(obs.points), size=attempts, replace=False)]
+    rows = []
+    shares = None
+    if profile:
+        _kernel_shares()  # drop the pile build's records
+    for k, point in enumerate(points):
+        env.restore(snap)
+        builds0 = solver.neighbor_builds
+        start = time.perf_counter()
+        out = env.retrieve(point)
+        wall = time.perf_counter() - start
+        frames = max(1, round(out.sim_time / FRAME_DT))
+        after = model_crossings(model, pile.positions(), pile.control.garment_enabled)
+        rows.append(dict(
+            wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
+            builds_per_frame=(solver.neighbor_builds - builds0) / frames,
+            dropped=solver.neighbor_overflow(), crossings_after=after.count,
+        ))  # fmt: skip
+        log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
+            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, {out.reason.value}, "
+            f"{after.count} crossings after")
+    if profile:
+        shares = _kernel_shares()
+    walls = [r["wall_s"] for r in rows]
+    sims = [r["sim_s"] for r in rows]
+    return dict(
+        scene=scene, seed=seed, particles=model.num_particles, garments=pile.num_garments,
+        attempts=attempts, wall_s_min=min(walls), wall_s_median=statistics.median(walls),
+        sim_s_median=statistics.median(sims),
+        wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
+        builds_per_frame_mean=float(np.mean([r["builds_per_frame"] for r in rows])),
+        dropped_candidates=max(r["dropped"] for r in rows),
+        longest_neighbor_list=solver.stats.longest_list,
+        crossings_before=before.count, crossings_between_garments_before=before.between_garments,
+        crossings_after=[r["crossings_after"] for r in rows],
+        outcomes=[r["outcome"] for r in rows], kernel_time_share=shares,
+    )  # fmt: skip
+
+
+def main(argv=None) -> int:
+    from scenes.config import scene_names
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenes", nargs="+", default=["washer", "sofa", "basket"],
+                   choices=scene_names())
+    p.add_argument("--seed", type=int, default=3, help="pile seed (default 3)")
+    p.add_argument("--attempts", type=int, default=3, help="retrievals per pile (>= 1)")
+    p.add_argument("--arch", default="cpu")
+    p.add_argument("--profile", action="store_true", help="kernel time per group")
+    p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
+    args = p.parse_args(argv)
+    if args.attempts < 1 or args.seed < 0:
+        p.error("--attempts must be >= 1 and --seed >= 0")
+    import taichi_garment as tg
+
+    tg.init(args.arch, kernel_profiler=args.profile)
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    results = [run_scene(s, args.seed, args.attempts, args.profile, log) for s in args.scenes]
+    if args.json:
+        print(json.dumps(results, indent=1))
+        return 0
+    for r in results:
+        print(f"{r['scene']:7s} seed {r['seed']}: {r['particles']} particles, "
+              f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
+              f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
+              f"simulated = {r['wall_per_sim_median']:.1f}x real time; "
+              f"{r['builds_per_frame_mean']:.2f} builds/frame; dropped "
+              f"{r['dropped_candidates']}; crossings {r['crossings_before']} settled "
+              f"({r['crossings_between_garments_before']} between garments), after "
+              f"{r['crossings_after']}")
+        if r["kernel_time_share"]:
+            print("        kernel time: " + ", ".join(
+                f"{k} {v:.0%}" for k, v in r["kernel_time_share"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
