@@ -298,7 +298,7 @@ def _scan_run(
     bucket_points: ti.template(), rest: ti.template(), excl_offsets: ti.template(),
     excl_indices: ti.template(), nbr: ti.template(),
 ):
-    """Add the partners of i among bucket slots [first, last) to its sorted list."""
+    """Append the partners of i among bucket slots [first, last) to its row (sorted later)."""
     for slot in range(first, last):
         q = bucket_points[slot]
         reach = ri + q[3]
