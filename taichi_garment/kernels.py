@@ -429,9 +429,10 @@ def build_neighbors(
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
     that may collide with it and lies within r_i + r_j + ``margin`` m, in rows of
     ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
-    lists are incomplete and the solver builds again with longer rows. Records x_build = x (N,3) m and the boxes of enabled
-    positions per block of SPREAD_BLOCK particles in ``boxes`` (4, ceil(N / SPREAD_BLOCK))
-    for the validity check of :func:`lists_excess`.
+    lists are incomplete and the solver builds again with longer rows. Records
+    x_build = x (N,3) m and the boxes of enabled positions per block of SPREAD_BLOCK
+    particles in ``boxes`` (4, ceil(N / SPREAD_BLOCK)) for the validity check of
+    :func:`lists_excess`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,

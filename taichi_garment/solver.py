@@ -284,7 +284,8 @@ class Solver:
                     self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
                     self._x_pred, self._w, self._dx, self._lam, self._props,
                     control.enabled_d, control.attach_d, control.attach_offset_d,
-                    control.handle_d, tether, control.tether_length_d, model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
+                    control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
+                    model.spring_params_d, model.color_offsets_d,
                     self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
                     alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
                 )  # fmt: skip
@@ -430,5 +431,6 @@ def partition_springs(
 
 
 __all__ = [
-    "MAX_GRIPPERS", "ContactStats", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig", "SpringSchedule",
+    "MAX_GRIPPERS", "ContactStats", "SimulationDiverged", "Snapshot", "Solver", "SolverConfig",
+    "SpringSchedule",
 ]  # fmt: skip

@@ -6,7 +6,8 @@ from physics_helpers import grid_cloth, run
 
 import taichi_garment as tg
 from taichi_garment.colliders import Collider, Plane
-from taichi_garment.diagnostics import count_crossings, model_crossings
+from taichi_garment.diagnostics import count_crossings, mesh_edges, model_crossings
+from taichi_garment.garments import GarmentCategory, make_garment, material_for
 from taichi_garment.solver import Solver, SolverConfig
 
 G = 9.81
@@ -76,7 +77,7 @@ def _corner_lift(long_range: bool) -> float:
     g = control.add_gripper(speed=0.5)
     control.grasp(g, state, v[0], radius=1e-3)
     control.move_to(g, v[0] + (0, 0, 0.8))
-    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    edges = mesh_edges(f)
     rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     run(solver, state, control, 150)
     x = state.positions()
@@ -153,3 +154,22 @@ def test_model_crossings_of_a_settled_two_sheet_drop_is_zero(ti_cpu):
     state, control = model.state(), model.control()
     run(Solver(model), state, control, 40)
     assert model_crossings(model, state.positions()).count == 0
+
+
+@pytest.mark.parametrize("category", [c.value for c in GarmentCategory])
+def test_every_category_dropped_on_its_side_does_not_cross_itself(ti_cpu, category):
+    # The drop: 90 deg tilt (the garment stands on a seam or edge), 5 cm above a
+    # plane, default settings, 2 s. At the old 10 x 2 substeps 43-272 edges crossed.
+    mesh = make_garment(category, seed=0)
+    stand = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    v = np.asarray(mesh.vertices, dtype=np.float64) @ stand.T
+    v[:, 2] += 0.05 - v[:, 2].min()
+    b = tg.ModelBuilder()
+    b.add_cloth(v, mesh.triangles, material_for(category), name=category)
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0), friction=0.6))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    run(Solver(model), state, control, 120)
+    x = state.positions()
+    assert x[:, 2].max() < v[:, 2].max() - 0.05  # it fell over
+    assert model_crossings(model, x).count == 0
