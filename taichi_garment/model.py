@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 
 import numpy as np
 import taichi as ti
 
 from taichi_garment import runtime
 from taichi_garment.builder import ModelData
+from taichi_garment.validation import as_positive
 
 MAX_GRIPPERS = 8
 
@@ -35,13 +35,6 @@ def _ndarray(values: np.ndarray, dtype, vec: int | None = None):
 
 
 _NP = {ti.f32: np.float32, ti.i32: np.int32}
-
-
-def _positive_finite(value, what: str) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{what} must be a positive finite number, got {value}")
-    return value
 
 
 class Model:
@@ -224,7 +217,7 @@ class Control:
     def add_gripper(self, position=(0.0, 0.0, 0.0), speed: float = 0.3) -> Gripper:
         if len(self.grippers) >= MAX_GRIPPERS:
             raise ValueError(f"at most {MAX_GRIPPERS} grippers")
-        speed = _positive_finite(speed, "gripper speed (m/s)")
+        speed = as_positive(speed, "gripper speed", "m/s")
         if not np.all(np.isfinite(np.asarray(position, dtype=np.float64))):
             raise ValueError("gripper position must be finite")
         g = Gripper(len(self.grippers), np.asarray(position, dtype=np.float64).copy(), [], speed)
@@ -236,7 +229,7 @@ class Control:
 
         The handle jumps to ``point``. Returns the attached particle indices.
         """
-        radius = _positive_finite(radius, "grasp radius (m)")
+        radius = as_positive(radius, "grasp radius")
         point = np.asarray(point, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(point)):
             raise ValueError("grasp point must be finite")
@@ -268,7 +261,7 @@ class Control:
         if not np.all(np.isfinite(wp)):
             raise ValueError("waypoints must be finite")
         if speed is not None:
-            gripper.speed = _positive_finite(speed, "gripper speed (m/s)")
+            gripper.speed = as_positive(speed, "gripper speed", "m/s")
         gripper.waypoints.extend(p.copy() for p in wp)
 
     def held_particles(self, gripper: Gripper) -> np.ndarray:

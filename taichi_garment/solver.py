@@ -189,7 +189,6 @@ class Solver:
         # than they save in candidates).
         reach = 2.0 * model.max_contact_radius + self.config.contact_margin
         self._cell = reach * (1.0 + 1e-4)
-        self.neighbor_builds = 0
         self.stats = ContactStats()
         self._built_for = None
         self._substep_partitioned = _Launcher(kernels.substep_partitioned)
@@ -311,7 +310,6 @@ class Solver:
                 break
             self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
             self.stats.regrowths += 1
-        self.neighbor_builds += 1
         self.stats.builds += 1
 
     def _check_divergence(self, state: State, control: Control) -> None:
@@ -329,6 +327,11 @@ class Solver:
                     g, name, self.step_count,
                     f"moves at {speed:.1f} m/s > max_speed {self.config.max_speed} m/s",
                 )  # fmt: skip
+
+    @property
+    def neighbor_builds(self) -> int:
+        """Neighbour-list builds since the Solver was made (``stats.builds``)."""
+        return self.stats.builds
 
     def neighbor_overflow(self) -> int:
         """Contact candidates dropped at the last neighbour build: always 0 (the lists grow

@@ -33,10 +33,10 @@ def as_finite_vec3(value, name: str) -> tuple[float, float, float]:
     return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
-def as_positive(value, name: str) -> float:
-    """``value`` as a finite float > 0 (a length in m); else ValueError."""
+def as_positive(value, name: str, unit: str = "m") -> float:
+    """``value`` as a finite float > 0 (in ``unit``, a length by default); else ValueError."""
     v = float(value)
-    require(math.isfinite(v) and v > 0, f"{name} must be a finite float > 0 m")
+    require(math.isfinite(v) and v > 0, f"{name} must be a finite float > 0 {unit}")
     return v
 
 
