@@ -92,7 +92,7 @@ class ModelData:
     rest_positions: np.ndarray  # (N,3) float64 m: the mesh as given
     masses: np.ndarray  # (N,) kg, lumped from triangle areas
     particle_garment: np.ndarray  # (N,) int32 garment index
-    contact_radius: np.ndarray  # (N,) m: cloth-cloth contact distance is r_i + r_j
+    contact_radius: np.ndarray  # (N,) m: cloth-cloth contact distance 2 max(r_i, r_j)
     collider_thickness: np.ndarray  # (N,) m: distance kept from colliders
     particle_friction: np.ndarray  # (N,2) [static, kinetic] coefficients
     spring_pairs: np.ndarray  # (S,2) int32 particle indices
@@ -140,13 +140,15 @@ class _Cloth:
 class ModelBuilder:
     """Collects cloth meshes and colliders; :meth:`finalize` builds the Taichi-side Model.
 
-    Cloth-cloth contact distance between particles i and j is ``r_i + r_j`` with
+    Cloth-cloth contact distance between particles i and j is ``2 max(r_i, r_j)`` with
     ``r_i = max(thickness / 2, CONTACT_SPACING_FACTOR * mean incident edge length)``: with
     particle-only contact a particle could slip through the gap between the particles of
     another sheet unless the contact distance covers the largest in-plane gap
-    (``edge / sqrt(2)`` on a right-triangle grid). Finer meshes therefore allow thinner
-    cloth. Self contact skips particles joined by any spring and pairs closer than their
-    contact distance in the rest shape (those would fight the rest shape forever).
+    (``edge / sqrt(2)`` on a right-triangle grid) of the coarser of the two sheets. With
+    ``r_i + r_j`` a glove (6 mm edges) passed through a dress (27 mm edges) wherever it
+    lay on one. Finer meshes therefore allow thinner cloth. Self contact skips particles
+    joined by any spring and pairs closer than their contact distance in the rest shape
+    (those would fight the rest shape forever).
 
     Args:
         gravity: (3,) m/s^2, default -9.81 along z (z is up everywhere in taichi-garment).

@@ -13,11 +13,15 @@ import taichi as ti
 from taichi_garment import colliders as _colliders
 
 vec3 = ti.math.vec3
-# Particles per block of the neighbour-list validity check (contiguous indices). Per
-# block b, boxes[DISP_LO, b]..boxes[DISP_HI, b] bound the displacements (m) since the
-# last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] the positions (m) then.
-SPREAD_BLOCK = 256
+# The neighbour-list validity check works on blocks of particles: block b holds the
+# particles spread[spread_starts[b]:spread_starts[b + 1]] (compact patches of one garment,
+# see solver.spread_blocks); boxes[DISP_LO, b]..boxes[DISP_HI, b] bound their displacements
+# (m) since the last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] their
+# positions (m) then.
 DISP_LO, DISP_HI, BUILD_LO, BUILD_HI = range(4)
+# Loops over those blocks run as this many tasks of consecutive blocks (see CHUNK): a few
+# per CPU thread balance the load.
+SPREAD_TASKS = 16
 # Taichi 1.7's CPU backend hands its threads range-for iterations in chunks of at least
 # 512 whatever ``block_dim`` says (its adaptive block size; the compile option to turn it
 # off is not honoured), so a loop over a few heavy items (blocks of particles or springs)
@@ -38,6 +42,7 @@ IVec2Arr = ti.types.ndarray(dtype=ti.math.ivec2, ndim=1)
 FArr = ti.types.ndarray(dtype=ti.f32, ndim=1)
 IArr = ti.types.ndarray(dtype=ti.i32, ndim=1)
 IArr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+FArr2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
 
 
@@ -135,10 +140,11 @@ def _project_spring(
 @ti.func
 def _gather_contact(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(),
+    nbr: ti.template(), nbr_dist: ti.template(), nbr_count: ti.template(),
 ):
     """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
-    the number of contacts; a pair's friction coefficients are the geometric means."""
+    the number of contacts; a pair's contact distance is ``nbr_dist`` (see
+    :func:`_pair_distance`), its friction coefficients the geometric means."""
     dx = vec3(0.0)
     count = 0
     wi = w[i]
@@ -147,12 +153,11 @@ def _gather_contact(
         xi = x[i]
         step_i = xi - x_prev[i]
         pi = props[i]
-        ri = pi[PROP_RADIUS]
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             d = xi - x[j]
             dist2 = d.dot(d)
-            rest = ri + props[j][PROP_RADIUS]
+            rest = nbr_dist[i, k]
             if dist2 < rest * rest and dist2 > 1e-18:
                 dist = ti.sqrt(dist2)
                 n = d * (1.0 / dist)
@@ -241,6 +246,11 @@ def _excluded(i, j, excl_offsets: ti.template(), excl_indices: ti.template()):
     return found
 
 
+# Same-garment pairs closer than this fraction of their contact distance in the rest
+# shape are no contact pairs (neighbours across a seam: they would push the seam apart).
+MIN_REST_FRACTION = 0.25
+
+
 @ti.func
 def _may_collide(
     i, j, gi, gj, reach, rest: ti.template(), excl_offsets: ti.template(),
@@ -248,14 +258,27 @@ def _may_collide(
 ):
     """Whether enabled particle j (garment gj) is a contact partner of i (garment gi):
     another particle, and if of the same garment, neither joined to i by a spring nor
-    closer than the contact distance ``reach`` m at rest."""
+    closer than MIN_REST_FRACTION of the contact distance ``reach`` m at rest."""
     ok = j != i
     if ok and gi == gj:
-        if (rest[i] - rest[j]).norm() < reach:
+        if (rest[i] - rest[j]).norm() < MIN_REST_FRACTION * reach:
             ok = False
         elif _excluded(i, j, excl_offsets, excl_indices):
             ok = False
     return ok
+
+
+@ti.func
+def _pair_distance(i, j, gi, gj, ri, rj, rest: ti.template()):
+    """Contact distance (m) of a pair: 2 max(r_i, r_j) (the coarser sheet's gaps decide,
+    see builder.ModelBuilder), but for two particles of one garment never more than their
+    rest distance. Such pairs (the front and back of a garment near a seam, where the
+    layers taper together) used to be left out and passed through each other; held at
+    their rest distance they cannot, and the rest shape is still free of contact force."""
+    d = 2.0 * ti.max(ri, rj)
+    if gi == gj:
+        d = ti.min(d, (rest[i] - rest[j]).norm())
+    return d
 
 
 @ti.func
@@ -301,7 +324,7 @@ def _scan_run(
     """Append the partners of i among bucket slots [first, last) to its row (sorted later)."""
     for slot in range(first, last):
         q = bucket_points[slot]
-        reach = ri + q[3]
+        reach = 2.0 * ti.max(ri, q[3])  # see builder.ModelBuilder
         d = xi - ti.Vector([q[0], q[1], q[2]])
         within = reach + margin
         if d.dot(d) < within * within:
@@ -354,14 +377,14 @@ def _find_partners(
 ):
     """Fill nbr[i] with the partners of enabled particle i; returns their count.
 
-    Scans the rows of cells (along x) within r_i + ``max_radius`` + ``margin`` m of x_i,
+    Scans the rows of cells (along x) within 2 max(r_i, ``max_radius``) + ``margin`` m of x_i,
     each only over the cells its part of the query sphere crosses."""
     inv_cell = 1.0 / cell
     xi = x[i]
     ri = radius[i]
     gi = garment[i]
     ci = _cell_of(xi, inv_cell)
-    search = ri + max_radius + margin
+    search = 2.0 * ti.max(ri, max_radius) + margin
     span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
     count = 0
     for dz in range(-span, span + 1):
@@ -387,21 +410,26 @@ def _find_partners(
 
 
 @ti.func
-def _measure_positions(x: ti.template(), enabled: ti.template(), boxes: ti.template()):
+def _measure_positions(
+    x: ti.template(), enabled: ti.template(), spread: ti.template(),
+    spread_starts: ti.template(), boxes: ti.template(),
+):
     """The BUILD boxes (m) of the enabled positions of each block of particles."""
-    n = x.shape[0]
-    for t in range(boxes.shape[1] * CHUNK):
+    num_blocks = boxes.shape[1]
+    for t in range(SPREAD_TASKS * CHUNK):
         if t % CHUNK != 0:
             continue
-        b = t // CHUNK
-        lo = vec3(1e30)
-        hi = vec3(-1e30)
-        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            if enabled[i] != 0:
-                lo = ti.min(lo, x[i])
-                hi = ti.max(hi, x[i])
-        boxes[BUILD_LO, b] = lo
-        boxes[BUILD_HI, b] = hi
+        q = t // CHUNK
+        for b in range(q * num_blocks // SPREAD_TASKS, (q + 1) * num_blocks // SPREAD_TASKS):
+            lo = vec3(1e30)
+            hi = vec3(-1e30)
+            for k in range(spread_starts[b], spread_starts[b + 1]):
+                i = spread[k]
+                if enabled[i] != 0:
+                    lo = ti.min(lo, x[i])
+                    hi = ti.max(hi, x[i])
+            boxes[BUILD_LO, b] = lo
+            boxes[BUILD_HI, b] = hi
 
 
 @ti.kernel
@@ -419,20 +447,23 @@ def build_neighbors(
     bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     nbr: IArr2,
+    nbr_dist: FArr2,
     nbr_count: IArr,
     longest: IArr,
+    spread: IArr,
+    spread_starts: IArr,
     boxes: Vec3Arr2,
     cell: ti.f32,
     margin: ti.f32,
     max_radius: ti.f32,
 ):
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
-    that may collide with it and lies within r_i + r_j + ``margin`` m, in rows of
-    ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
-    lists are incomplete and the solver builds again with longer rows. Records
-    x_build = x (N,3) m and the boxes of enabled positions per block of SPREAD_BLOCK
-    particles in ``boxes`` (4, ceil(N / SPREAD_BLOCK)) for the validity check of
-    :func:`lists_excess`.
+    that may collide with it and lies within 2 max(r_i, r_j) + ``margin`` m, in rows of
+    ``nbr`` (N, K), with the pair's contact distance (m) in ``nbr_dist`` (N, K);
+    ``longest`` (1,) gets the longest list found: if it exceeds K the lists are incomplete
+    and the solver builds again with longer rows. Records x_build = x (N,3) m and the
+    boxes of enabled positions per block of particles (see ``spread`` at the top of this
+    module) in ``boxes`` (4, B) for the validity check of :func:`lists_excess`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
@@ -454,8 +485,12 @@ def build_neighbors(
             ti.atomic_max(longest[0], count)
             if count <= nbr.shape[1]:
                 count = _sort_row(i, count, nbr)
+                for k in range(count):
+                    j = nbr[i, k]
+                    nbr_dist[i, k] = _pair_distance(i, j, garment[i], garment[j], radius[i],
+                                                    radius[j], rest)
         nbr_count[i] = ti.min(count, nbr.shape[1])
-    _measure_positions(x, enabled, boxes)
+    _measure_positions(x, enabled, spread, spread_starts, boxes)
 
 
 @ti.func
@@ -485,7 +520,7 @@ def _lists_excess(boxes: ti.template(), margin, contact):
     blocks found that may, else a value <= 0.
 
     For blocks a, b of particles, with boxes of displacement since the build and of
-    position at the build (see SPREAD_BLOCK): particles i of a and j of b have closed
+    position at the build (see ``spread`` above): particles i of a and j of b have closed
     in by at most ``bound``, the diagonal of the box of d_i - d_j. A pair missing from
     the lists was at least max(contact + ``margin``, gap(a, b)) m apart, so it cannot be
     in contact (closer than ``contact`` m, the largest contact distance) while ``bound``
@@ -525,33 +560,38 @@ def _lists_excess(boxes: ti.template(), margin, contact):
 @ti.func
 def _measure_displacements(
     x: ti.template(), v: ti.template(), x_build: ti.template(), enabled: ti.template(),
-    boxes: ti.template(), gravity, h,
+    spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(), gravity, h,
 ):
     """The DISP boxes of each block of particles (see :func:`_add_displacement`)."""
-    n = x.shape[0]
-    for t in range(boxes.shape[1] * CHUNK):
+    num_blocks = boxes.shape[1]
+    for t in range(SPREAD_TASKS * CHUNK):
         if t % CHUNK != 0:
             continue
-        b = t // CHUNK
-        lo = vec3(1e30)
-        hi = vec3(-1e30)
-        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
-        boxes[DISP_LO, b] = lo
-        boxes[DISP_HI, b] = hi
+        q = t // CHUNK
+        for b in range(q * num_blocks // SPREAD_TASKS, (q + 1) * num_blocks // SPREAD_TASKS):
+            lo = vec3(1e30)
+            hi = vec3(-1e30)
+            for k in range(spread_starts[b], spread_starts[b + 1]):
+                i = spread[k]
+                lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
+            boxes[DISP_LO, b] = lo
+            boxes[DISP_HI, b] = hi
 
 
 @ti.kernel
 def lists_excess(
-    x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, boxes: Vec3Arr2, gx: ti.f32,
-    gy: ti.f32, gz: ti.f32, h: ti.f32, margin: ti.f32, contact: ti.f32,
+    x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, spread: IArr,
+    spread_starts: IArr, boxes: Vec3Arr2, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32,
+    margin: ti.f32, contact: ti.f32,
 ) -> ti.f32:
     """The check of :func:`_lists_excess` (m; > 0: rebuild) for the current state.
 
-    ``boxes`` (4, ceil(N / SPREAD_BLOCK)) vec3 (see SPREAD_BLOCK); gravity (gx, gy, gz)
+    ``spread`` (N,) particles in block order, ``spread_starts`` (B+1,) where each block
+    starts in it, ``boxes`` (4, B) vec3 (see the top of this module); gravity (gx, gy, gz)
     m/s^2; ``contact`` m is twice the largest contact radius.
     """
-    _measure_displacements(x, v, x_build, enabled, boxes, vec3(gx, gy, gz), h)
+    _measure_displacements(x, v, x_build, enabled, spread, spread_starts, boxes,
+                           vec3(gx, gy, gz), h)
     return _lists_excess(boxes, margin, contact)
 
 
@@ -627,11 +667,12 @@ def _finish_particle(
 @ti.func
 def _contact_pass(
     x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
-    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), relaxation,
+    props: ti.template(), nbr: ti.template(), nbr_dist: ti.template(),
+    nbr_count: ti.template(), relaxation,
 ):
     """Averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase."""
     for i in x:
-        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count)
+        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_dist, nbr_count)
         dx[i] = corr * (relaxation / ti.max(count, 1))
 
 
@@ -658,6 +699,7 @@ def substep_colored(
     params: Vec3Arr,
     color_offsets: IArr,
     nbr: IArr2,
+    nbr_dist: FArr2,
     nbr_count: IArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
@@ -700,7 +742,7 @@ def substep_colored(
         for i in x:
             _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_dist, nbr_count, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
                          ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
@@ -709,10 +751,10 @@ def substep_colored(
 @ti.func
 def _contact_correction(
     i, x_seen: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(), relaxation,
+    nbr: ti.template(), nbr_dist: ti.template(), nbr_count: ti.template(), relaxation,
 ):
     """Averaged Jacobi contact correction (m) of particle i against positions ``x_seen``."""
-    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count)
+    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_dist, nbr_count)
     return corr * (relaxation / ti.max(count, 1))
 
 
@@ -738,8 +780,11 @@ def substep_partitioned(
     params: Vec3Arr,
     blocks: IVec2Arr,
     nbr: IArr2,
+    nbr_dist: FArr2,
     nbr_count: IArr,
     x_build: Vec3Arr,
+    spread: IArr,
+    spread_starts: IArr,
     boxes: Vec3Arr2,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
@@ -790,7 +835,7 @@ def substep_partitioned(
                              handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
                     x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr,
-                                                      nbr_count, relaxation)
+                                                      nbr_dist, nbr_count, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
             for i in range(blocks[b][0], blocks[b + 1][0]):
@@ -802,24 +847,28 @@ def substep_partitioned(
             if ti.static(it >= contact_from):
                 for i in range(n):
                     x_seen[i] = x[i]
-    for t in range(boxes.shape[1] * CHUNK):
+    num_spread = boxes.shape[1]
+    for t in range(SPREAD_TASKS * CHUNK):
         if t % CHUNK != 0:
             continue
-        b = t // CHUNK
-        lo = vec3(1e30)
-        hi = vec3(-1e30)
-        for i in range(b * SPREAD_BLOCK, ti.min(n, (b + 1) * SPREAD_BLOCK)):
-            corr = vec3(0.0)
-            if ti.static(contact_from < iterations):
-                corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
-                                           relaxation)
-            _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred, w,
-                             props, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders,
-                             inv_h)
-            if ti.static(contact_from < iterations):
-                lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
-        boxes[DISP_LO, b] = lo
-        boxes[DISP_HI, b] = hi
+        q = t // CHUNK
+        for b in range(q * num_spread // SPREAD_TASKS, (q + 1) * num_spread // SPREAD_TASKS):
+            lo = vec3(1e30)
+            hi = vec3(-1e30)
+            for k in range(spread_starts[b], spread_starts[b + 1]):
+                i = spread[k]
+                corr = vec3(0.0)
+                if ti.static(contact_from < iterations):
+                    corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_dist,
+                                               nbr_count,
+                                               relaxation)
+                _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
+                                 w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                                 num_colliders, inv_h)
+                if ti.static(contact_from < iterations):
+                    lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
+            boxes[DISP_LO, b] = lo
+            boxes[DISP_HI, b] = hi
     result = 0.0
     if ti.static(contact_from < iterations):
         result = _lists_excess(boxes, margin, contact)

@@ -179,10 +179,13 @@ class Solver:
         self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
+        self._nbr_dist = ti.ndarray(ti.f32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         self._longest = ti.ndarray(ti.i32, shape=1)
-        blocks = (n + kernels.SPREAD_BLOCK - 1) // kernels.SPREAD_BLOCK
-        self._boxes = ti.ndarray(ti.math.vec3, shape=(4, blocks))
+        spread, spread_starts = spread_blocks(model.data)
+        self._spread = _ndarray(spread, ti.i32)
+        self._spread_starts = _ndarray(spread_starts, ti.i32)
+        self._boxes = ti.ndarray(ti.math.vec3, shape=(4, spread_starts.shape[0] - 1))
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
         # Query spheres reach r_i + max radius + margin <= one cell (a little less, so
         # rounding never adds a row of cells to the scan; finer cells cost more per row
@@ -261,8 +264,9 @@ class Solver:
                     # The partitioned substep returns the check for the next one; at a frame
                     # start the state may have been set from outside since.
                     excess = self._lists_excess(
-                        x, v, self._x_build, control.enabled_d, self._boxes, gx, gy, gz, h,
-                        cfg.contact_margin, contact,
+                        x, v, self._x_build, control.enabled_d, self._spread,
+                        self._spread_starts, self._boxes, gx, gy, gz, h, cfg.contact_margin,
+                        contact,
                     )  # fmt: skip
                 if self._built_for != key or excess > 0.0:
                     self._build_neighbors(x, control)
@@ -274,7 +278,8 @@ class Solver:
                     self._dx, self._lam, self._props, control.enabled_d, control.attach_d,
                     control.attach_offset_d, control.handle_d, tether,
                     control.tether_length_d, self._pairs, self._params,
-                    self._blocks, self._nbr, self._nbr_count, self._x_build, self._boxes,
+                    self._blocks, self._nbr, self._nbr_dist, self._nbr_count, self._x_build,
+                    self._spread, self._spread_starts, self._boxes,
                     *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
                     cfg.contact_relaxation, cfg.contact_margin, contact,
                 )  # fmt: skip
@@ -285,7 +290,8 @@ class Solver:
                     control.enabled_d, control.attach_d, control.attach_offset_d,
                     control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
                     model.spring_params_d, model.color_offsets_d,
-                    self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
+                    self._nbr, self._nbr_dist, self._nbr_count, *colliders.args,
+                    colliders.num_colliders,
                     alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
                 )  # fmt: skip
         self.step_count += 1
@@ -300,15 +306,19 @@ class Solver:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-                self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
-                self._longest, self._boxes, self._cell, self.config.contact_margin,
+                self._bucket_items, self._bucket_points, self._nbr, self._nbr_dist,
+                self._nbr_count,
+                self._longest, self._spread, self._spread_starts, self._boxes, self._cell,
+                self.config.contact_margin,
                 m.max_contact_radius,
             )  # fmt: skip
             longest = int(self._longest.to_numpy()[0])
             self.stats.longest_list = max(self.stats.longest_list, longest)
             if longest <= self._nbr.shape[1]:
                 break
-            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
+            rows = (m.num_particles, _grown(longest))
+            self._nbr = ti.ndarray(ti.i32, shape=rows)
+            self._nbr_dist = ti.ndarray(ti.f32, shape=rows)
             self.stats.regrowths += 1
         self.stats.builds += 1
 
@@ -385,6 +395,42 @@ class ContactStats:
 def _grown(needed: int) -> int:
     """Row capacity for ``needed`` items with room to spare (a power of two >= 5/4 of it)."""
     return 1 << int(math.ceil(math.log2(max(needed, 1) * 1.25)))
+
+
+#: Particles per block of the neighbour-list validity check (at most). The check bounds
+#: how far two particles may have closed in by the spread of their blocks' displacements,
+#: so blocks are compact patches of one garment: a swinging or unfolding garment moves
+#: each patch nearly rigidly. In mesh order (outline first) a block of 256 spanned a whole
+#: garment, and a retrieval rebuilt the lists ~18 times a frame.
+SPREAD_BLOCK_PARTICLES = 64
+
+
+def spread_blocks(
+    data: ModelData, size: int = SPREAD_BLOCK_PARTICLES
+) -> tuple[np.ndarray, np.ndarray]:
+    """Blocks of at most ``size`` particles for the neighbour-list check: each garment's
+    particles split by recursive median bisection of their rest positions along the
+    longest side. Returns ``spread`` (N,) int32, the particles block by block, and
+    ``starts`` (B+1,) int32, where each block starts in it. Deterministic."""
+    rest = np.asarray(data.rest_positions, dtype=np.float64)
+    blocks: list[np.ndarray] = []
+    for g in range(data.num_garments):
+        pending = [np.arange(data.particle_offsets[g], data.particle_offsets[g + 1])]
+        while pending:
+            part = pending.pop()
+            if part.size <= size:
+                if part.size:
+                    blocks.append(part)
+                continue
+            pieces = -(-part.size // size)
+            p = rest[part]
+            axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+            part = part[np.argsort(p[:, axis], kind="stable")]
+            cut = part.size * (pieces // 2) // pieces
+            pending += [part[cut:], part[:cut]]  # the first half is split first
+    spread = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
+    starts = np.concatenate([[0], np.cumsum([b.size for b in blocks])])
+    return spread.astype(np.int32), starts.astype(np.int32)
 
 
 BLOCKS_PER_THREAD = 4

@@ -173,3 +173,20 @@ def test_every_category_dropped_on_its_side_does_not_cross_itself(ti_cpu, catego
     x = state.positions()
     assert x[:, 2].max() < v[:, 2].max() - 0.05  # it fell over
     assert model_crossings(model, x).count == 0
+
+
+def test_a_fine_sheet_does_not_fall_through_a_coarse_one(ti_cpu):
+    # Glove-like 6 mm edges on dress-like 27 mm edges: with the contact distance r_i + r_j
+    # (13 mm) the fine particles fell through the 19 mm gaps of the coarse grid; the
+    # coarser sheet's spacing must decide (2 max(r_i, r_j)).
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(15, 0.378, origin=(-0.19, -0.19, 0.01)))
+    b.add_cloth(*grid_cloth(16, 0.09, origin=(-0.045, -0.045, 0.06)))
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0), friction=0.6))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    run(Solver(model), state, control, 60)
+    x = state.positions()
+    coarse, fine = x[: 15 * 15], x[15 * 15 :]
+    assert fine[:, 2].min() > coarse[:, 2].max() + 0.005
+    assert model_crossings(model, x).count == 0
