@@ -208,6 +208,10 @@ class RetrievalConfig:
             nothing.
         speed: gripper speed, m/s.
         place_lift: m, height above the pick and place points of a pick-and-place move.
+        release_clearance: m; after the waypoints a retrieval lowers the target until its
+            lowest particle is this high above the floor of ``target_region`` (or rests on
+            something), then releases: a garment dropped from the carry height swings
+            and lands half outside the region.
         release_settle_time: s simulated after a release.
     """
 
@@ -218,6 +222,7 @@ class RetrievalConfig:
     snap_distance: float = 0.05
     speed: float = 0.6
     place_lift: float = 0.15
+    release_clearance: float = 0.05
     release_settle_time: float = 1.0
 
     def __post_init__(self):
@@ -226,6 +231,7 @@ class RetrievalConfig:
         _require(0 < self.grasp_radius < 0.2, "grasp_radius must be in (0, 0.2) m")
         _require(0 < self.speed <= 5, "speed must be in (0, 5] m/s")
         _require(self.release_settle_time >= 0, "release_settle_time must be >= 0 s")
+        _require(0 <= self.release_clearance < 1, "release_clearance must be in [0, 1) m")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -325,9 +325,10 @@ class GarmentPileEnv:
 
     def _follow(self, kind: ActionKind, grasp: np.ndarray, place, target: int,
                 motion: _Motion) -> None:
-        """Carry, release and settle, recording in ``motion`` the simulated time and whether
-        the target touched the floor: checked every frame of a retrieval's carry (it ends
-        over the floor beside the fixture, so not after the release) and of a
+        """Carry, lower (a retrieval, see :meth:`_lower`), release and settle, recording in
+        ``motion`` the simulated time and whether the target touched the floor: checked
+        every frame of a retrieval's carry (it ends over the floor beside the fixture, so
+        not while it is lowered there or after the release) and of a
         pick-and-place's carry and settle (it must end in the pile). A retrieval that
         touched the floor stops there."""
         pile = self._pile()
@@ -346,11 +347,38 @@ class GarmentPileEnv:
                 motion.touched_floor = True
                 if kind is ActionKind.RETRIEVE:
                     break
+        if kind is ActionKind.RETRIEVE and not motion.touched_floor:
+            self._lower(target, step)
         control.release(self._gripper)
         for _ in range(round(rc.release_settle_time / FRAME_DT)):
             step()
             if kind is ActionKind.PICK_PLACE and not motion.touched_floor:
                 motion.touched_floor = self.judge.touches_floor(state.positions(), target)
+
+    def _lower(self, target: int, step) -> None:
+        """Lower the target over the target region until its lowest particle is
+        ``release_clearance`` m above the region's floor or rests on something (it went
+        down by less than a quarter of the handle's travel over LOWER_REST_FRAMES
+        frames), as a robot sets a garment down before letting go."""
+        pile = self._pile()
+        rc = self.config.retrieval
+        floor = rc.target_region.lo[2] + rc.release_clearance
+        s = slice(*pile.model.data.particle_offsets[target : target + 2])
+        lowest = [float(pile.state.positions()[s, 2].min())]
+        if lowest[0] <= floor:
+            return
+        pile.control.follow(self._gripper, [self._gripper.position - (0.0, 0.0, lowest[0] - floor)],
+                            rc.speed)
+        while self._gripper.moving:
+            step()
+            lowest.append(float(pile.state.positions()[s, 2].min()))
+            if lowest[-1] <= floor:
+                break
+            if len(lowest) > LOWER_REST_FRAMES:
+                went_down = lowest[-1 - LOWER_REST_FRAMES] - lowest[-1]
+                if went_down < 0.25 * rc.speed * FRAME_DT * LOWER_REST_FRAMES:
+                    break
+        pile.control.stop(self._gripper)
 
     def _keep_books(self, kind: ActionKind, target: int, success: bool) -> None:
         if kind is ActionKind.RETRIEVE and success:
@@ -385,6 +413,10 @@ class _Motion:
 
     sim_time: float = 0.0
     touched_floor: bool = False
+
+
+#: Frames over which a lowered garment that stopped going down counts as resting.
+LOWER_REST_FRAMES = 5
 
 
 def _resolve_waypoints(start: np.ndarray, waypoints) -> list[np.ndarray]:

@@ -264,6 +264,10 @@ class Control:
             gripper.speed = as_positive(speed, "gripper speed", "m/s")
         gripper.waypoints.extend(p.copy() for p in wp)
 
+    def stop(self, gripper: Gripper) -> None:
+        """Drop the gripper's remaining waypoints: the handle stays where it is."""
+        gripper.waypoints.clear()
+
     def held_particles(self, gripper: Gripper) -> np.ndarray:
         return np.flatnonzero(self.attach == gripper.index)
 
