@@ -35,7 +35,7 @@ class _Rejected(Exception):
     """This attempt's pile is unacceptable; draw another."""
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(kw_only=True)
 class Pile:
     """A settled pile and the live simulation holding it.
 
@@ -173,6 +173,7 @@ def _settle(
     solver,
     state,
     control,
+    *,
     t: float,
     min_time: float,
     max_time: float,
@@ -180,7 +181,9 @@ def _settle(
     enabled: np.ndarray,
     record: _Recorder | None,
 ) -> float:
-    """Step frames until the RMS speed of enabled particles is below ``rest_speed``."""
+    """Step frames from time ``t`` s for at least ``min_time`` s and at most ``max_time`` s,
+    until the RMS speed of the ``enabled`` particles (N,) bool is below ``rest_speed`` m/s;
+    return the time reached."""
     steps_min = int(round(min_time / FRAME_DT))
     steps_max = max(steps_min, int(round(max_time / FRAME_DT)))
     for k in range(steps_max):
@@ -230,7 +233,14 @@ def build_pile(
     for attempt in range(1, config.max_pile_attempts + 1):
         attempt_rng = np.random.default_rng(rng.integers(2**63 - 1))
         try:
-            pile = _try_pile(config, attempt_rng, num_garments, resolution, record_every, progress)
+            pile = _try_pile(
+                config,
+                attempt_rng,
+                num_garments=num_garments,
+                resolution=resolution,
+                record_every=record_every,
+                progress=progress,
+            )
             pile.seed = seed
         except (SimulationDiverged, _Rejected) as err:
             last_error = str(err)
@@ -251,7 +261,7 @@ def build_pile(
     )
 
 
-def _try_pile(config, rng, num_garments, resolution, record_every, progress) -> Pile:
+def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) -> Pile:
     garments = choose_garments(config, rng, num_garments, resolution)
     fixture = build_fixture(config.fixture, config.fixture_friction)
     loading = config.loading
@@ -286,12 +296,12 @@ def _try_pile(config, rng, num_garments, resolution, record_every, progress) -> 
             solver,
             state,
             control,
-            t,
-            settle.min_time_per_garment,
-            settle.max_time_per_garment,
-            settle.rest_speed,
-            enabled_particles,
-            record,
+            t=t,
+            min_time=settle.min_time_per_garment,
+            max_time=settle.max_time_per_garment,
+            rest_speed=settle.rest_speed,
+            enabled=enabled_particles,
+            record=record,
         )
         x = state.positions().astype(np.float64)
         # Reject as soon as a garment landed outside: later drops cannot bring it back.
@@ -316,12 +326,12 @@ def _try_pile(config, rng, num_garments, resolution, record_every, progress) -> 
             solver,
             state,
             control,
-            t,
-            min(0.3, settle.final_time),
-            settle.final_time,
-            settle.rest_speed,
-            np.ones(model.num_particles, dtype=bool),
-            record,
+            t=t,
+            min_time=min(0.3, settle.final_time),
+            max_time=settle.final_time,
+            rest_speed=settle.rest_speed,
+            enabled=np.ones(model.num_particles, dtype=bool),
+            record=record,
         )
         if progress:
             progress(f"final settle done, t = {t:.2f} s")
@@ -330,16 +340,16 @@ def _try_pile(config, rng, num_garments, resolution, record_every, progress) -> 
     frames = record.frames if record else [state.positions()]
     times = record.times if record else [t]
     return Pile(
-        config,
-        0,
-        garments,
-        fixture,
-        model,
-        state,
-        control,
-        solver,
-        frames,
-        times,
+        config=config,
+        seed=0,
+        garments=garments,
+        fixture=fixture,
+        model=model,
+        state=state,
+        control=control,
+        solver=solver,
+        frames=frames,
+        frame_times=times,
         sim_time=t,
         wall_time=0.0,
         attempts=0,

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from taichi_garment.validation import require
+
 _MAX_SPRING_COLORS = 64
 
 
@@ -50,17 +52,17 @@ class ClothMaterial:
         for name in ("density", "stretch_stiffness", "shear_stiffness", "bend_stiffness",
                      "damping", "friction", "static_friction", "thickness"):
             value = getattr(self, name)
-            _require(value is None or math.isfinite(value), f"{name} must be finite")
-        _require(self.density > 0, "density must be > 0 kg/m^2")
+            require(value is None or math.isfinite(value), f"{name} must be finite")
+        require(self.density > 0, "density must be > 0 kg/m^2")
         if self.stretch_stiffness is not None:
-            _require(self.stretch_stiffness > 0, "stretch_stiffness must be > 0 N/m or None")
-        _require(self.shear_stiffness >= 0, "shear_stiffness must be >= 0 N/m")
-        _require(self.bend_stiffness >= 0, "bend_stiffness must be >= 0 N/m")
-        _require(self.damping >= 0, "damping must be >= 0 1/s")
-        _require(self.friction >= 0, "friction must be >= 0")
+            require(self.stretch_stiffness > 0, "stretch_stiffness must be > 0 N/m or None")
+        require(self.shear_stiffness >= 0, "shear_stiffness must be >= 0 N/m")
+        require(self.bend_stiffness >= 0, "bend_stiffness must be >= 0 N/m")
+        require(self.damping >= 0, "damping must be >= 0 1/s")
+        require(self.friction >= 0, "friction must be >= 0")
         if self.static_friction is not None:
-            _require(self.static_friction >= self.friction, "static_friction must be >= friction")
-        _require(0 < self.thickness < 0.1, "thickness must be in (0, 0.1) m")
+            require(self.static_friction >= self.friction, "static_friction must be >= friction")
+        require(0 < self.thickness < 0.1, "thickness must be in (0, 0.1) m")
 
     @property
     def mu_static(self) -> float:
@@ -73,11 +75,6 @@ class SpringKind(enum.IntEnum):
     STRETCH = 0
     SHEAR = 1
     BEND = 2
-
-
-def _require(cond: bool, message: str) -> None:
-    if not cond:
-        raise ValueError(message)
 
 
 @dataclasses.dataclass(frozen=True)

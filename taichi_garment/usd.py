@@ -7,7 +7,7 @@ Time codes are frame numbers: time code ``t`` is ``t / fps`` seconds.
 
 A ``.usda`` path writes text; ``.usd`` and ``.usdc`` write the binary crate format. The
 file appears atomically: the stage is exported to a temporary file in the same directory
-and moved over ``path`` with ``os.replace``.
+and moved over ``path`` with ``os.replace`` (:func:`taichi_garment.atomic.atomic_path`).
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ import enum
 import math
 import os
 import pathlib
-import uuid
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdUtils, Vt
 
+from taichi_garment.atomic import atomic_path
 from taichi_garment.camera import Camera
 
 _FORMATS = {".usd": "usdc", ".usdc": "usdc", ".usda": "usda"}
@@ -287,17 +287,10 @@ class StageWriter:
             start = end = 0.0
         self._stage.SetStartTimeCode(start)
         self._stage.SetEndTimeCode(end)
-        directory = self.path.parent
-        directory.mkdir(parents=True, exist_ok=True)
-        tmp = directory / f".{self.path.stem}.{uuid.uuid4().hex[:12]}.tmp{self.path.suffix}"
-        try:
+        with atomic_path(self.path, keep_suffix=True) as tmp:
             ok = self._stage.GetRootLayer().Export(str(tmp), "", {"format": self._format})
             if not ok:
                 raise OSError(f"USD export to {tmp} failed")
-            os.replace(tmp, self.path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
         return self.path
 
     def __enter__(self) -> StageWriter:
