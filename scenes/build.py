@@ -4,13 +4,16 @@
 
 Writes into DIR (default renders/<scene>-<seed>/; the files are staged beside it and
 replace an older run's folder only once all are written): scene.usd (or .usda) with the
-fixture, every garment time-sampled over the settling and the scene camera;
-pointcloud.npz; rgb.png, depth.png, pointcloud.png from the scene camera; summary.json.
+fixture, every garment time-sampled over the settling in the scene's frame, the scene
+camera and the observed point cloud (a Points prim with per-point garment ids); for the
+washer, loading.usd with the loading phase in the upright drum; pointcloud.npz; rgb.png,
+depth.png, pointcloud.png from the scene camera; summary.json.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -18,38 +21,111 @@ import numpy as np
 
 from taichi_garment.atomic import atomic_write, atomic_write_text
 
+FPS = 60.0
+"""USD time codes per second: time code = frame number of the simulation (1/60 s)."""
 
-def write_stage(path: Path, pile, frames, times, camera, colors=None) -> None:
-    """USD stage: fixture meshes, every garment time-sampled at ``times`` s from
-    ``frames`` (each (N,3) m, all particles), and the scene camera."""
+
+def subsample(recording, max_frames: int = 0):
+    """(frames, times, enabled) of a :class:`scenes.pile.Recording`, at most
+    ``max_frames`` evenly spread samples (0: all), the first and last always kept."""
+    frames, times, enabled = recording.frames, recording.times, recording.enabled
+    if max_frames and len(frames) > max_frames:
+        pick = np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))
+        return [frames[i] for i in pick], [times[i] for i in pick], [enabled[i] for i in pick]
+    return list(frames), list(times), list(enabled)
+
+
+def scene_stage(
+    path: Path,
+    pile,
+    *,
+    frames,
+    times,
+    enabled=None,
+    fixture=None,
+    camera=None,
+    colors=None,
+):
+    """A :class:`taichi_garment.usd.StageWriter` (not saved yet) with the fixture meshes
+    (default ``pile.fixture``), every garment time-sampled at ``times`` s from ``frames``
+    (each (N,3) m, all particles) and the camera, if given.
+
+    ``enabled`` ((G,) bool per frame, default all True) hides a garment that is not in the
+    simulation yet: its mesh is invisible at those samples and its parked positions are
+    not written.
+    """
     from taichi_garment.usd import StageWriter
 
-    writer = StageWriter(path, fps=60.0)
-    for name, v, f in pile.fixture.meshes():
+    writer = StageWriter(path, fps=FPS)
+    for name, v, f in (fixture or pile.fixture).meshes():
         writer.add_static_mesh(name, v, f)
     offsets = pile.model.particle_offsets
-    names = []
+    codes = [round(t * FPS) for t in times]
+    if enabled is None:
+        enabled = [np.ones(pile.num_garments, dtype=bool)] * len(frames)
     for g, mesh in enumerate(pile.garments):
-        names.append(f"g{g}_{mesh.category.value}")
+        name = f"g{g}_{mesh.category.value}"
+        part = slice(int(offsets[g]), int(offsets[g + 1]))
+        shown = [bool(e[g]) for e in enabled]
         extra = {} if colors is None else {"color": tuple(colors[g])}
+        if not any(shown):  # never in this recording: a valid, hidden mesh
+            extra["rest_points"] = frames[0][part]
         writer.add_garment(
-            names[-1],
-            np.asarray(mesh.triangles),
-            num_vertices=int(offsets[g + 1] - offsets[g]),
-            **extra,
+            name, np.asarray(mesh.triangles), num_vertices=part.stop - part.start, **extra
         )
-    for frame, t in zip(frames, times):
-        writer.add_frame(
-            round(t * 60.0),
-            {name: frame[offsets[g] : offsets[g + 1]] for g, name in enumerate(names)},
-        )
-    writer.set_time_range(round(times[0] * 60.0), round(times[-1] * 60.0))
-    writer.add_camera("scene_camera", camera)
-    writer.save()
+        before = None
+        for frame, code, on in zip(frames, codes, shown):
+            if on != before:
+                writer.set_visible(name, on, code)
+                before = on
+            if on:
+                writer.set_points(name, frame[part], code)
+    writer.set_time_range(codes[0], codes[-1])
+    if camera is not None:
+        writer.add_camera("scene_camera", camera)
+    return writer
 
 
-def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -> dict:
-    """Write USD, point cloud, PNGs and summary for a built pile; return the summary."""
+def add_observation(writer, points, garment_ids, *, colors, scores=None) -> str:
+    """The observed cloud as ``/World/Observations/point_cloud``: per-point ``garment_id``
+    and, where a model scored the points, ``affordance``; coloured by score where given
+    (viridis, 0-1), else by garment (``colors`` (G,3))."""
+    ids = np.asarray(garment_ids)
+    if scores is None:
+        shown = np.asarray(colors)[ids % len(colors)]
+    else:
+        from matplotlib import colormaps
+
+        shown = colormaps["viridis"](np.clip(np.asarray(scores, np.float64), 0, 1))[:, :3]
+    return writer.add_points("point_cloud", points, garment_ids=ids, scores=scores, colors=shown)
+
+
+def pile_depth_range(depth: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """(lo, hi) m of the colour scale of a depth image: the depths of garment pixels
+    (labels >= 0) with 5 % margins, so the pile's relief shows (the floor and the
+    fixture, metres away, saturate at the ends); every finite pixel when no garment is
+    in view."""
+    d = np.asarray(depth, dtype=np.float64)
+    finite = np.isfinite(d)
+    pick = finite & (np.asarray(labels) >= 0)
+    if not pick.any():
+        pick = finite
+    if not pick.any():
+        return 0.0, 1.0
+    lo, hi = float(d[pick].min()), float(d[pick].max())
+    pad = max(0.05 * (hi - lo), 0.005)
+    return lo - pad, hi + pad
+
+
+def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0, scores=None) -> dict:
+    """Write USD, point cloud, PNGs and summary for a built pile; return the summary.
+
+    ``scene.usd`` holds the settle in the scene's own frame, the camera and the observed
+    cloud (``/World/Observations/point_cloud`` with per-point garment ids); ``scores``
+    (4096,) float, a model's affordance per observed point, go into it as the
+    ``affordance`` primvar. A scene with a loading pose (the washer) also gets
+    ``loading.usd``: the loading phase in its own frame, with the upright drum.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,13 +144,26 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     cloud = observe(render, seed=pile.seed)
     colors = garment_colors(pile.num_garments)
 
-    # USD: fixture, garments with their motion, camera.
-    usd_path = out / ("scene.usda" if usda else "scene.usd")
-    frames, times = pile.frames, pile.frame_times
-    if max_frames and len(frames) > max_frames:
-        pick = np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))
-        frames, times = [frames[i] for i in pick], [times[i] for i in pick]
-    write_stage(usd_path, pile, frames, times, camera, colors)
+    # USD: fixture, garments with their motion, camera, the observation.
+    ext = ".usda" if usda else ".usd"
+    usd_path = out / f"scene{ext}"
+    frames, times, enabled = subsample(pile.recording, max_frames)
+    writer = scene_stage(
+        usd_path, pile, frames=frames, times=times, enabled=enabled, camera=camera, colors=colors
+    )
+    add_observation(writer, cloud.points, cloud.garment_ids, colors=colors, scores=scores)
+    writer.save()
+    written = [usd_path]
+    loading_frames = 0
+    if pile.loading is not None:
+        lf, lt, le = subsample(pile.loading, max_frames)
+        loading_path = out / f"loading{ext}"
+        scene_stage(
+            loading_path, pile, frames=lf, times=lt, enabled=le, fixture=pile.loading.fixture,
+            colors=colors,
+        ).save()  # fmt: skip
+        written.append(loading_path)
+        loading_frames = len(lf)
 
     intr = camera.intrinsics
     arrays = dict(
@@ -92,9 +181,14 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
     save_png(out / "rgb.png", shade(render, colors))
     depth = render.depth.copy()
     finite = np.isfinite(depth)
+    lo, hi = pile_depth_range(depth, render.labels)
+    garment = finite & (render.labels >= 0)
     fig, ax = plt.subplots(figsize=(6, 5))
-    im = ax.imshow(np.where(finite, depth, np.nan), cmap="viridis")
-    fig.colorbar(im, ax=ax, label="depth (m)")
+    # Fixture and floor in grey (their own scale), the garments in colour on the pile's.
+    ax.imshow(np.where(finite & ~garment, depth, np.nan), cmap="gray_r", alpha=0.6)
+    im = ax.imshow(np.where(garment, depth, np.nan), cmap="viridis", vmin=lo, vmax=hi)
+    fig.colorbar(im, ax=ax, label="garment depth (m)", extend="both")
+    ax.set_title(f"depth: garments in colour, {lo:.2f}-{hi:.2f} m; fixture grey", fontsize=9)
     ax.set_axis_off()
     fig.savefig(out / "depth.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
@@ -131,10 +225,11 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0) -
         visible_garment_points=int(cloud.num_visible),
         point_cloud_padded=bool(cloud.padded),
         usd_frames=len(frames),
+        loading_usd_frames=loading_frames,
         files=sorted(
             str(p.name)
             for p in [
-                usd_path,
+                *written,
                 out / "pointcloud.npz",
                 out / "rgb.png",
                 out / "depth.png",
@@ -171,13 +266,30 @@ def main(argv=None) -> int:
         return _build(args, stage)
 
 
-def _build(args, stage) -> int:
-    from tqdm import tqdm
+def pile_progress(desc: str):
+    """A bar over a pile's stages (drops and final settle) with a total and an ETA, and
+    the ``progress(line, done, total)`` callback that :func:`scenes.pile.build_pile`
+    reports to. Returns (bar, callback)."""
+    from taichi_garment.progress import bar
 
+    b = bar(desc, total=1, unit="stages")
+
+    def progress(line: str, done: int, total: int | None) -> None:
+        if total is not None and total != b.total:
+            b.total = total
+        b.n = done
+        b.set_postfix_str(line[:60], refresh=False)
+        b.refresh()
+
+    return b, progress
+
+
+def _build(args, stage) -> int:
     import taichi_garment as tg
     from scenes.cli import fail
     from scenes.config import get_scene
     from scenes.pile import PileError, build_pile
+    from taichi_garment.progress import note_first_compile
     from taichi_garment.solver import SimulationDiverged
 
     start = time.perf_counter()
@@ -186,12 +298,8 @@ def _build(args, stage) -> int:
     except (RuntimeError, ValueError) as err:
         return fail(str(err))
     cfg = get_scene(args.scene)
-    bar = tqdm(desc=f"building {args.scene} pile", unit="stage", leave=False)
-
-    def progress(msg: str) -> None:
-        bar.set_postfix_str(msg[:60])
-        bar.update(1)
-
+    note_first_compile()
+    bar, progress = pile_progress(f"building {args.scene} pile")
     try:
         pile = build_pile(
             cfg,
@@ -205,6 +313,7 @@ def _build(args, stage) -> int:
         bar.close()
         return fail(str(err))
     bar.close()
+    print("writing USD, point cloud and renders...", file=sys.stderr, flush=True)
     summary = write_outputs(pile, stage.path, usda=args.usda, max_frames=args.frames)
     summary["total_wall_s"] = round(time.perf_counter() - start, 2)
     atomic_write_text(stage.path / "summary.json", json.dumps(summary, indent=2))

@@ -9,6 +9,8 @@ diverged or spilled out of the fixture's region is rejected and redrawn.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import math
 import time
@@ -27,6 +29,26 @@ from taichi_garment.solver import SimulationDiverged
 FRAME_DT = 1.0 / 60.0
 
 
+Progress = Callable[[str, int, "int | None"], None]
+"""``progress(line, done, total)``: a status line, stages done, stages in all (None:
+unchanged)."""
+
+_PROGRESS: contextvars.ContextVar[Progress | None] = contextvars.ContextVar(
+    "pile_progress", default=None
+)
+
+
+@contextlib.contextmanager
+def reporting_to(progress: Progress | None):
+    """Within the block, piles built without a ``progress`` argument (e.g. by an
+    environment's ``reset``) report to ``progress``."""
+    token = _PROGRESS.set(progress)
+    try:
+        yield
+    finally:
+        _PROGRESS.reset(token)
+
+
 class PileError(RuntimeError):
     """No acceptable pile could be made within the configured number of attempts."""
 
@@ -36,11 +58,32 @@ class _Rejected(Exception):
 
 
 @dataclasses.dataclass(kw_only=True)
+class Recording:
+    """Time samples of one phase of a pile's making, all in one frame of reference.
+
+    Attributes:
+        fixture: the fixture the garments moved in during this phase.
+        frames: particle positions, each (N, 3) float32 m, every particle of the model.
+        times: s of simulated time since the first drop, one per frame.
+        enabled: (G,) bool per frame: the garments in the simulation at that time (a
+            garment not yet dropped is parked out of the way and shown nowhere).
+    """
+
+    fixture: Fixture
+    frames: list[np.ndarray]
+    times: list[float]
+    enabled: list[np.ndarray]
+
+
+@dataclasses.dataclass(kw_only=True)
 class Pile:
     """A settled pile and the live simulation holding it.
 
-    ``frames`` are recorded particle positions (F, N, 3) float32 m at ``frame_times`` s, in
-    the scene's final frame (loading-phase frames are turned into place too).
+    ``recording`` holds the time samples in the scene's own frame: every drop for a
+    scene without a loading pose; for the washer, from the moment the loaded pile is
+    turned into the machine to the end of the final settle. ``loading`` (scenes with a
+    loading pose, when recording) holds the loading phase in the loading frame, with the
+    upright drum as its fixture; it is never turned into the scene.
     """
 
     config: SceneConfig
@@ -51,11 +94,20 @@ class Pile:
     state: tg.State
     control: tg.Control
     solver: tg.Solver
-    frames: list[np.ndarray]
-    frame_times: list[float]
+    recording: Recording
+    loading: Recording | None
     sim_time: float
     wall_time: float
     attempts: int
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        """Recorded positions in the scene's frame (``recording.frames``)."""
+        return self.recording.frames
+
+    @property
+    def frame_times(self) -> list[float]:
+        return self.recording.times
 
     @property
     def num_garments(self) -> int:
@@ -152,21 +204,26 @@ def _build_model(garments, fixture: Fixture) -> tg.Model:
 
 
 class _Recorder:
-    def __init__(self, every: int, transform: Callable[[np.ndarray], np.ndarray] | None):
+    """Keeps every ``every``-th sample offered, in the frame it is given."""
+
+    def __init__(self, every: int):
         self.every = max(1, int(every))
-        self.transform = transform
         self.frames: list[np.ndarray] = []
         self.times: list[float] = []
+        self.enabled: list[np.ndarray] = []
         self.count = 0
 
-    def __call__(self, state: tg.State, t: float, force: bool = False):
+    def __call__(self, state: tg.State, control: tg.Control, t: float, force: bool = False):
         if force or self.count % self.every == 0:
-            x = state.positions()
-            if self.transform is not None:
-                x = self.transform(x).astype(np.float32)
-            self.frames.append(x)
+            self.frames.append(state.positions())
             self.times.append(t)
+            self.enabled.append(control.garment_enabled.copy())
         self.count += 1
+
+    def recording(self, fixture: Fixture) -> Recording:
+        return Recording(
+            fixture=fixture, frames=self.frames, times=self.times, enabled=self.enabled
+        )
 
 
 def _settle(
@@ -190,7 +247,7 @@ def _settle(
         solver.step(state, state, control, FRAME_DT)
         t += FRAME_DT
         if record is not None:
-            record(state, t)
+            record(state, control, t)
         if k + 1 >= steps_min and (k + 1) % 10 == 0:
             v = state.velocities()[enabled]
             if v.size == 0 or float(np.sqrt((v**2).sum(axis=1).mean())) < rest_speed:
@@ -213,7 +270,7 @@ def build_pile(
     num_garments: int | None = None,
     resolution: float | None = None,
     record_every: int = 0,
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
 ) -> Pile:
     """Generate, drop and settle a pile; same (config, seed, arguments), same pile.
 
@@ -222,11 +279,15 @@ def build_pile(
         resolution: garment edge length m for every garment (default per category, times
             ``config.resolution_scale``).
         record_every: keep positions every this many frames for playback (0: final only).
-        progress: called with a short status line after each stage.
+        progress: called as ``progress(line, done, total)`` after each stage: a short
+            status line, stages done and the stages of this attempt (one per drop, one
+            for the final settle); a redrawn attempt starts again at 0. Default: the
+            callback of an enclosing :func:`reporting_to` (none: silent).
     """
     if num_garments is not None and not 1 <= num_garments <= 9:
         raise ValueError(f"num_garments must be in [1, 9], got {num_garments}")
     tg.ensure_init()
+    progress = progress or _PROGRESS.get()
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
     last_error = ""
@@ -245,7 +306,7 @@ def build_pile(
         except (SimulationDiverged, _Rejected) as err:
             last_error = str(err)
             if progress:
-                progress(f"attempt {attempt}: {err}; redrawing")
+                progress(f"attempt {attempt}: {err}; redrawing", 0, None)
             continue
         out = outside_fractions(config, pile.model, pile.positions())
         if out.max() <= config.max_outside_fraction:
@@ -255,7 +316,7 @@ def build_pile(
         g = int(out.argmax())
         last_error = f"garment {g} ({pile.garments[g].name}) {out[g]:.0%} outside the region"
         if progress:
-            progress(f"attempt {attempt}: {last_error}; redrawing")
+            progress(f"attempt {attempt}: {last_error}; redrawing", 0, None)
     raise PileError(
         f"no acceptable {config.name} pile in {config.max_pile_attempts} attempts: {last_error}"
     )
@@ -270,11 +331,17 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
         transform = loading.apply
     else:
         drop_fixture, transform = fixture, None
-    record = _Recorder(record_every, transform) if record_every else None
+    # Samples are kept in the frame they are simulated in: a loading phase is its own
+    # recording, never turned into the scene (it would pass through the cabinet).
+    record = _Recorder(record_every) if record_every else None
+    loading_record = None
     model = _build_model(garments, drop_fixture)
     state, control = model.state(), model.control()
     solver = tg.Solver(model, config.solver)
     settle = config.settle
+    stages = len(garments) + (settle.final_time > 0)
+    if progress:
+        progress(f"dropping {len(garments)} garments", 0, stages)
     for g in range(model.num_garments):
         control.set_garment_enabled(g, False)
     x = state.positions().astype(np.float64)
@@ -311,16 +378,22 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
             k = int(out.argmax())
             raise _Rejected(f"garment {k} ({garments[k].name}) {out[k]:.0%} outside the region")
         if progress:
-            progress(f"dropped {mesh.name} ({g + 1}/{len(garments)}), t = {t:.2f} s")
+            progress(f"dropped {mesh.name} ({g + 1}/{len(garments)}), t = {t:.2f} s",
+                     g + 1, stages)  # fmt: skip
     if loading is not None:
         # Turn the settled pile into the machine and let it settle there; a pile that
         # rose above the real drum would land in the cabinet wall, so reject it first.
+        if record is not None:
+            if record.times[-1] != t:
+                record(state, control, t, force=True)  # the loaded pile, loading frame
+            loading_record = record.recording(drop_fixture)
         x = loading.apply(state.positions().astype(np.float64))
         model = _build_model(garments, fixture)
         state, control = model.state(positions=x), model.control()
         solver = tg.Solver(model, config.solver)
         if record is not None:
-            record.transform = None
+            record = _Recorder(record_every)
+            record(state, control, t, force=True)  # the scene's first sample: turned pile
     if settle.final_time > 0:
         t = _settle(
             solver,
@@ -334,11 +407,11 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
             record=record,
         )
         if progress:
-            progress(f"final settle done, t = {t:.2f} s")
-    if record is not None:
-        record(state, t, force=True)
-    frames = record.frames if record else [state.positions()]
-    times = record.times if record else [t]
+            progress(f"final settle done, t = {t:.2f} s", stages, stages)
+    if record is None:
+        record = _Recorder(1)
+    if not record.times or record.times[-1] != t:
+        record(state, control, t, force=True)
     return Pile(
         config=config,
         seed=0,
@@ -348,8 +421,8 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
         state=state,
         control=control,
         solver=solver,
-        frames=frames,
-        frame_times=times,
+        recording=record.recording(fixture),
+        loading=loading_record,
         sim_time=t,
         wall_time=0.0,
         attempts=0,

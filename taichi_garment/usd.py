@@ -2,7 +2,9 @@
 
 Stages are written with a ``/World`` Xform default prim, ``upAxis = Z`` and
 ``metersPerUnit = 1`` by default, so positions in metres go in unchanged. Prims live
-under ``/World/Fixtures/<name>``, ``/World/Garments/<name>`` and ``/World/Cameras/<name>``.
+under ``/World/Fixtures/<name>``, ``/World/Garments/<name>``, ``/World/Cameras/<name>``,
+``/World/Observations/<name>`` (point clouds, with per-point ``garment_id`` and
+``affordance`` primvars) and ``/World/Grippers/<name>`` (a moving handle and its path).
 Time codes are frame numbers: time code ``t`` is ``t / fps`` seconds.
 
 A ``.usda`` path writes text; ``.usd`` and ``.usdc`` write the binary crate format. The
@@ -232,6 +234,138 @@ class StageWriter:
         """Write one time sample for several garments: ``{name: points (V, 3)}``."""
         for name, points in points_by_garment.items():
             self.set_points(name, points, time_code)
+
+    def set_visible(self, name: str, visible: bool, time_code: float) -> None:
+        """Time-sample garment ``name``'s visibility (``inherited`` or ``invisible``): a
+        garment not yet in the simulation is hidden, not shown where it is parked."""
+        if name not in self._garments:
+            raise KeyError(f"no garment named {name!r}; add it with add_garment first")
+        mesh, _ = self._garments[name]
+        token = UsdGeom.Tokens.inherited if visible else UsdGeom.Tokens.invisible
+        t = _time(time_code)
+        mesh.GetVisibilityAttr().Set(token, Usd.TimeCode(t))
+        self._times.append(t)
+
+    def add_points(
+        self,
+        name: str,
+        points: np.ndarray,
+        *,
+        garment_ids: np.ndarray | None = None,
+        scores: np.ndarray | None = None,
+        colors: np.ndarray | None = None,
+        width: float = 0.006,
+    ) -> str:
+        """Add a point cloud (what a camera saw) as a ``UsdGeom.Points`` prim.
+
+        Args:
+            name: prim name; the prim is ``/World/Observations/<name>``.
+            points: (N, 3) positions, stage units.
+            garment_ids: optional (N,) int per-point garment index: primvar ``garment_id``
+                (int, vertex interpolation).
+            scores: optional (N,) float per-point score, e.g. a model's affordance in
+                [0, 1]: primvar ``affordance`` (float, vertex interpolation).
+            colors: optional (N, 3) per-point display colours, linear RGB in [0, 1].
+            width: point diameter, stage units (> 0).
+
+        Returns:
+            The prim path.
+        """
+        pts = _points(points, "points")
+        n = len(pts)
+        if not (math.isfinite(float(width)) and width > 0):
+            raise ValueError(f"width must be > 0, got {width!r}")
+        path = self._prim_path("Observations", name)
+        prim = UsdGeom.Points.Define(self._stage, path)
+        prim.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
+        prim.CreateWidthsAttr(Vt.FloatArray([float(width)]))
+        prim.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+        lo = pts.min(axis=0) - width / 2 if n else np.zeros(3, np.float32)
+        hi = pts.max(axis=0) + width / 2 if n else np.zeros(3, np.float32)
+        prim.CreateExtentAttr(_extent(np.stack([lo, hi])))
+        primvars = UsdGeom.PrimvarsAPI(prim)
+        if garment_ids is not None:
+            ids = np.asarray(garment_ids)
+            if ids.shape != (n,) or ids.dtype.kind not in "iu":
+                raise ValueError(f"garment_ids must be ({n},) ints, got {ids.shape} {ids.dtype}")
+            primvars.CreatePrimvar(
+                "garment_id", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex
+            ).Set(Vt.IntArray.FromNumpy(np.ascontiguousarray(ids, dtype=np.int32)))
+        if scores is not None:
+            sc = np.asarray(scores, dtype=np.float32)
+            if sc.shape != (n,) or not np.all(np.isfinite(sc)):
+                raise ValueError(f"scores must be ({n},) finite floats, got shape {sc.shape}")
+            primvars.CreatePrimvar(
+                "affordance", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex
+            ).Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(sc)))
+        if colors is not None:
+            rgb = np.asarray(colors, dtype=np.float32)
+            ok = rgb.shape == (n, 3) and np.all(np.isfinite(rgb))
+            if not ok or (n and (rgb.min() < 0 or rgb.max() > 1)):
+                raise ValueError(f"colors must be ({n}, 3) floats in [0, 1]")
+            prim.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(
+                Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(rgb))
+            )
+        return path
+
+    def add_path(
+        self,
+        name: str,
+        positions: np.ndarray,
+        time_codes: Sequence[float],
+        *,
+        active: Sequence[bool] | None = None,
+        radius: float = 0.015,
+        color: Sequence[float] = (0.1, 0.1, 0.1),
+    ) -> str:
+        """Add a moving handle (a gripper) under ``/World/Grippers/<name>``: ``handle``,
+        an Xform whose translation is time-sampled at ``time_codes`` from ``positions``
+        (T, 3) stage units, with a sphere of ``radius`` as its ``marker``; and ``path``,
+        the whole path as a linear ``BasisCurves`` (not moving). ``active`` (T,)
+        optionally hides the marker while the handle holds nothing.
+
+        Returns:
+            The group's prim path.
+        """
+        pos = _points(positions, "positions")
+        times = [_time(t) for t in time_codes]
+        if len(times) != len(pos) or len(pos) < 1:
+            raise ValueError(f"need one time code per position, got {len(times)} for {len(pos)}")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("time codes must increase")
+        if not (math.isfinite(float(radius)) and radius > 0):
+            raise ValueError(f"radius must be > 0, got {radius!r}")
+        path = self._prim_path("Grippers", name)
+        UsdGeom.Xform.Define(self._stage, path)
+        op = UsdGeom.Xform.Define(self._stage, f"{path}/handle").AddTranslateOp()
+        for p, t in zip(pos.astype(np.float64), times):
+            op.Set(Gf.Vec3d(*p.tolist()), Usd.TimeCode(t))
+        sphere = UsdGeom.Sphere.Define(self._stage, f"{path}/handle/marker")
+        sphere.CreateRadiusAttr(float(radius))
+        sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-radius), Gf.Vec3f(radius)]))
+        sphere.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+            Vt.Vec3fArray([_color(color, "color")])
+        )
+        if active is not None:
+            flags = [bool(a) for a in active]
+            if len(flags) != len(times):
+                raise ValueError("active must have one flag per position")
+            vis = sphere.CreateVisibilityAttr()
+            for flag, t in zip(flags, times):
+                vis.Set(UsdGeom.Tokens.inherited if flag else UsdGeom.Tokens.invisible,
+                        Usd.TimeCode(t))  # fmt: skip
+        curve = UsdGeom.BasisCurves.Define(self._stage, f"{path}/path")
+        curve.CreateTypeAttr(UsdGeom.Tokens.linear)
+        curve.CreateCurveVertexCountsAttr(Vt.IntArray([len(pos)]))
+        curve.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pos))
+        curve.CreateWidthsAttr(Vt.FloatArray([float(radius) / 3]))
+        curve.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+        curve.CreateExtentAttr(_extent(pos))
+        curve.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+            Vt.Vec3fArray([_color(color, "color")])
+        )
+        self._times.extend(times)
+        return path
 
     def add_camera(self, name: str, camera: Camera, *, focal_length: float = 24.0) -> str:
         """Add a ``UsdGeom.Camera`` matching a :class:`taichi_garment.camera.Camera`.

@@ -128,7 +128,8 @@ def test_outputs_usd_round_trip(piles, tmp_path):
     from taichi_garment.usd import check_compliance
 
     pile = piles["washer"]
-    summary = write_outputs(pile, tmp_path, usda=True, max_frames=20)
+    scores = np.linspace(0.0, 1.0, 4096, dtype=np.float32)  # as a caller with a model would
+    summary = write_outputs(pile, tmp_path, usda=True, max_frames=20, scores=scores)
     stage = Usd.Stage.Open(str(tmp_path / "scene.usda"))
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
     assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0
@@ -157,6 +158,101 @@ def test_outputs_usd_round_trip(piles, tmp_path):
     assert written["dropped_contact_candidates"] == 0
     for png in ("rgb.png", "depth.png", "pointcloud.png"):
         assert (tmp_path / png).stat().st_size > 1000
+    # What the robot saw and what it thought: the observed cloud, ids and scores per point.
+    cloud = UsdGeom.Points(stage.GetPrimAtPath("/World/Observations/point_cloud"))
+    np.testing.assert_array_equal(np.asarray(cloud.GetPointsAttr().Get()), data["points"])
+    primvars = UsdGeom.PrimvarsAPI(cloud)
+    ids = np.asarray(primvars.GetPrimvar("garment_id").Get())
+    np.testing.assert_array_equal(ids, data["garment_ids"])
+    np.testing.assert_array_equal(np.asarray(primvars.GetPrimvar("affordance").Get()), scores)
+    # The washer's loading phase is a stage of its own, in the upright drum.
+    assert {"scene.usda", "loading.usda"} <= set(written["files"])
+    assert written["loading_usd_frames"] >= 2
+    loading = Usd.Stage.Open(str(tmp_path / "loading.usda"))
+    assert loading.GetEndTimeCode() <= stage.GetStartTimeCode()
+    assert check_compliance(tmp_path / "loading.usda") == []
+
+
+def _garment_samples(path, pile):
+    """{garment: [(time code, points (V,3) or None when hidden)]} read back from a USD."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    out = {}
+    for g, m in enumerate(pile.garments):
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Garments/g{g}_{m.category.value}"))
+        vis = mesh.GetVisibilityAttr()
+        out[g] = [
+            (t, None if vis.Get(t) == UsdGeom.Tokens.invisible
+             else np.asarray(mesh.GetPointsAttr().Get(t), dtype=np.float64))
+            for t in sorted(set(mesh.GetPointsAttr().GetTimeSamples())
+                            | set(vis.GetTimeSamples()))
+        ]  # fmt: skip
+    return out
+
+
+def _check_physical(samples, fixture, region=None, max_outside=0.0, fps=60.0):
+    """Every shown sample clear of the fixture's solids (and inside ``region``), and no
+    particle faster than 10 m/s between two shown samples (a fall from 2 m reaches 6.3)."""
+    colliders = ColliderSet.from_colliders(fixture.colliders)
+    shown = 0
+    for track in samples.values():
+        previous = None
+        for t, x in track:
+            if x is None:
+                previous = None
+                continue
+            shown += 1
+            assert colliders.sdf_and_grad(x)[0].min() > -0.01, f"inside the fixture at {t}"
+            if region is not None:
+                assert 1.0 - region.contains(x).mean() <= max_outside, f"outside at {t}"
+            if previous is not None:
+                speed = np.linalg.norm(x - previous[1], axis=1).max() * fps / (t - previous[0])
+                assert speed < 10.0, f"a jump of {speed:.1f} m/s at time code {t}"
+            previous = (t, x)
+    assert shown >= 2
+
+
+@pytest.mark.parametrize("name", ["washer", "sofa", "basket"])
+def test_usd_replay_stays_in_the_scene(piles, name, tmp_path):
+    from scenes.build import scene_stage, subsample
+
+    pile = piles[name]
+    frames, times, enabled = subsample(pile.recording)
+    scene_stage(tmp_path / "s.usd", pile, frames=frames, times=times, enabled=enabled).save()
+    samples = _garment_samples(tmp_path / "s.usd", pile)
+    cfg = pile.config
+    # The washer's scene stage starts once the loaded pile is turned into the machine: from
+    # then on every garment stays inside the drum (never inside the cabinet wall).
+    region = cfg.pile_region if cfg.loading is not None else None
+    _check_physical(samples, pile.fixture, region, cfg.max_outside_fraction)
+    # A garment not dropped yet is hidden, not shown where it is parked.
+    if cfg.loading is None:
+        first = [track[0][1] is None for track in samples.values()]
+        assert first == [False] + [True] * (pile.num_garments - 1)
+    else:
+        assert all(track[0][1] is not None for track in samples.values())
+        lf, lt, le = subsample(pile.loading)
+        scene_stage(
+            tmp_path / "l.usd", pile, frames=lf, times=lt, enabled=le,
+            fixture=pile.loading.fixture,
+        ).save()  # fmt: skip
+        _check_physical(_garment_samples(tmp_path / "l.usd", pile), pile.loading.fixture)
+        assert lt[-1] == times[0]  # the loading stage ends where the scene stage starts
+
+
+def test_depth_scale_is_set_by_the_pile():
+    from scenes.build import pile_depth_range
+
+    depth = np.full((4, 4), 4.8)  # the floor, far away
+    depth[1:3, 1:3] = [[2.00, 2.05], [2.10, 2.20]]  # the garments
+    depth[0, 0] = np.inf  # background
+    labels = np.full((4, 4), -2)
+    labels[1:3, 1:3] = 0
+    lo, hi = pile_depth_range(depth, labels)
+    assert 1.98 < lo < 2.0 and 2.2 < hi < 2.22
+    # No garment in view: every finite pixel sets the scale.
+    assert pile_depth_range(depth, np.full((4, 4), -2)) == pytest.approx((1.86, 4.94))
 
 
 @pytest.mark.parametrize(

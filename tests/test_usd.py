@@ -117,3 +117,66 @@ def test_bad_input(tmp_path):
     with pytest.raises(KeyError):
         w.save()
         usd.read_mesh_points(tmp_path / "x.usd", "/World/Garments/nope")
+
+
+def test_visibility_points_and_gripper_path_round_trip(tmp_path, rng):
+    path = tmp_path / "obs.usda"
+    w = usd.StageWriter(path, fps=60)
+    w.add_garment("g", np.array([[0, 1, 2]]))
+    w.set_visible("g", False, 0)
+    w.set_visible("g", True, 5)
+    w.set_points("g", np.eye(3), 5)
+    pts = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
+    ids = rng.integers(0, 3, 50)
+    scores = rng.uniform(0, 1, 50).astype(np.float32)
+    cloud = w.add_points("cloud", pts, garment_ids=ids, scores=scores, colors=np.full((50, 3), 0.5))
+    bare = w.add_points("bare", pts)
+    handle = np.array([[0.0, 0, 0.5], [0.1, 0, 0.5], [0.1, 0, 0.9]])
+    grip = w.add_path("gripper", handle, [0, 4, 8], active=[True, True, False])
+    w.save()
+    assert usd.check_compliance(path) == []
+
+    stage = Usd.Stage.Open(str(path))
+    vis = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Garments/g")).GetVisibilityAttr()
+    assert vis.Get(0) == UsdGeom.Tokens.invisible and vis.Get(7) == UsdGeom.Tokens.inherited
+    assert cloud == "/World/Observations/cloud"
+    prim = UsdGeom.Points(stage.GetPrimAtPath(cloud))
+    np.testing.assert_array_equal(np.asarray(prim.GetPointsAttr().Get()), pts)
+    pv = UsdGeom.PrimvarsAPI(prim)
+    gid, aff = pv.GetPrimvar("garment_id"), pv.GetPrimvar("affordance")
+    assert gid.GetInterpolation() == UsdGeom.Tokens.vertex
+    np.testing.assert_array_equal(np.asarray(gid.Get()), ids)
+    np.testing.assert_array_equal(np.asarray(aff.Get()), scores)
+    extent = np.asarray(prim.GetExtentAttr().Get())
+    assert np.all(extent[0] <= pts.min(0)) and np.all(extent[1] >= pts.max(0))
+    assert not UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(bare)).GetPrimvar("affordance")
+
+    xf = UsdGeom.Xformable(stage.GetPrimAtPath(f"{grip}/handle"))
+    for t, want in zip(
+        [0, 4, 8, 2], [handle[0], handle[1], handle[2], (handle[0] + handle[1]) / 2]
+    ):
+        got = xf.ComputeLocalToWorldTransform(Usd.TimeCode(t)).ExtractTranslation()
+        np.testing.assert_allclose(list(got), want, atol=1e-9)
+    marker = UsdGeom.Sphere(stage.GetPrimAtPath(f"{grip}/handle/marker")).GetVisibilityAttr()
+    assert marker.Get(4) == UsdGeom.Tokens.inherited and marker.Get(8) == UsdGeom.Tokens.invisible
+    curve = UsdGeom.BasisCurves(stage.GetPrimAtPath(f"{grip}/path"))
+    assert curve.GetTypeAttr().Get() == UsdGeom.Tokens.linear
+    np.testing.assert_allclose(np.asarray(curve.GetPointsAttr().Get()), handle, rtol=1e-6)
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, 8)
+
+
+def test_points_and_path_reject_bad_input(tmp_path):
+    w = usd.StageWriter(tmp_path / "x.usd")
+    pts = np.zeros((4, 3))
+    with pytest.raises(ValueError, match="garment_ids"):
+        w.add_points("a", pts, garment_ids=np.zeros(3, int))
+    with pytest.raises(ValueError, match="scores"):
+        w.add_points("b", pts, scores=[0.1, np.nan, 0.2, 0.3])
+    with pytest.raises(ValueError, match="NaN"):
+        w.add_points("c", [[0, 0, np.nan]])
+    with pytest.raises(ValueError, match="one time code per position"):
+        w.add_path("p", pts, [0, 1])
+    with pytest.raises(ValueError, match="increase"):
+        w.add_path("q", pts, [0, 1, 1, 2])
+    with pytest.raises(KeyError, match="no garment"):
+        w.set_visible("nope", True, 0)
