@@ -3,8 +3,11 @@
     python -m scenes.retrieve washer --seed 0 --random
     python -m scenes.retrieve sofa --seed 2 --point 0.3,0.1,0.6
 
-Prints the outcome and writes renders/<scene>-<seed>-retrieve/: motion.usd (the pile and
-the retrieval, time-sampled), strip.png (frames from the scene camera) and outcome.json.
+Prints progress (the pile's stages, then the retrieval in simulated seconds, each with an
+ETA) and the outcome, and writes renders/<scene>-<seed>-retrieve/: motion.usd (the pile
+and the retrieval time-sampled, the observed point cloud with garment ids, the gripper's
+path), strip.png (captioned frames from the scene camera), motion.gif (a short captioned
+video from the scene camera) and outcome.json.
 """
 
 from __future__ import annotations
@@ -13,6 +16,15 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+VIDEO_FPS = 10.0
+"""Frames per second of motion.gif."""
+VIDEO_MAX_FRAMES = 45
+"""At most this many frames in motion.gif, evenly spread over the recorded motion (a
+4-5 s retrieval plays at about real time; each frame is one render)."""
+STRIP_TILES = 6
+RECORD_EVERY = 2
+"""Keep every 2nd simulated frame (1/30 s) of the retrieval."""
 
 
 def main(argv=None) -> int:
@@ -35,43 +47,146 @@ def main(argv=None) -> int:
         return _retrieve(args, stage)
 
 
+def _tracked_env_class():
+    from scenes.env import GarmentPileEnv
+
+    class TrackedEnv(GarmentPileEnv):
+        """Keeps the gripper handle (time s, position (3,) m, holding) with every recorded
+        frame, and reports each simulated frame to ``on_frame`` (the progress bar)."""
+
+        handle: list[tuple[float, np.ndarray, bool]]
+        on_frame = None
+
+        def _record(self, state, t: float) -> None:
+            count = len(self.frames)
+            super()._record(state, t)
+            if len(self.frames) > count:
+                g = self.pile.control.grippers[0]
+                self.handle.append((t, np.array(g.position, dtype=np.float64), bool(g.active)))
+            if self.on_frame is not None:
+                self.on_frame(t)
+
+    return TrackedEnv
+
+
+def expected_motion_time(config, point) -> float:
+    """Simulated s a retrieval from ``point`` takes: the waypoints' path at the gripper
+    speed, then the settle after the release (an estimate: the grasp snaps to the pile,
+    and a carry that touches the floor stops early)."""
+    from scenes.env import _resolve_waypoints
+
+    rc = config.retrieval
+    path = [np.asarray(point, dtype=np.float64)] + _resolve_waypoints(point, rc.waypoints)
+    length = sum(float(np.linalg.norm(b - a)) for a, b in zip(path, path[1:]))
+    return length / rc.speed + rc.release_settle_time
+
+
+def evenly(count: int, most: int) -> list[int]:
+    """At most ``most`` indices of ``range(count)``, evenly spread, first and last kept."""
+    return sorted({int(i) for i in np.linspace(0, count - 1, min(most, count)).round()})
+
+
+def render_views(camera, pile, frames, picks, on_view=None) -> dict[int, np.ndarray]:
+    """Shaded (H, W, 3) uint8 views from ``camera`` of ``frames[i]`` [(t s, positions)]
+    for each i in ``picks``; ``on_view()`` after each (the progress bar)."""
+    from scenes.observe import render_scene
+    from taichi_garment.viz import garment_colors, shade
+
+    colors = garment_colors(pile.num_garments)
+    views = {}
+    for i in picks:
+        views[i] = shade(render_scene(camera, pile.fixture, pile.model, frames[i][1]), colors)
+        if on_view is not None:
+            on_view()
+    return views
+
+
 def _retrieve(args, stage) -> int:
     import taichi_garment as tg
-    from scenes.build import write_stage
+    from scenes.build import FPS, add_observation, pile_progress, scene_stage
     from scenes.cli import fail
-    from scenes.env import GarmentPileEnv
-    from scenes.observe import render_scene
-    from scenes.pile import PileError
-    from taichi_garment.viz import save_png, shade
+    from scenes.pile import PileError, reporting_to
+    from taichi_garment.progress import bar, note_first_compile
+    from taichi_garment.viz import caption, garment_colors, save_gif, save_png
 
     try:
         tg.init(args.arch)
     except (RuntimeError, ValueError) as err:
         return fail(str(err))
-    point = args.point
-    env = GarmentPileEnv(
+    note_first_compile()
+    env = _tracked_env_class()(
         args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution
     )
+    pile_bar, progress = pile_progress(f"building {args.scene} pile")
     try:
-        obs = env.reset()
+        with reporting_to(progress):
+            obs = env.reset()
     except PileError as err:
+        pile_bar.close()
         return fail(str(err))
+    pile_bar.close()
+    point = args.point
     if point is None:
         rng = np.random.default_rng(args.seed)
         point = obs.points[rng.integers(len(obs.points))].astype(float)
     pile = env.pile
     start_x = pile.state.positions()
-    env.record_every = 2
-    outcome = env.retrieve(point)
+    env.record_every, env.handle = RECORD_EVERY, []
+    expected = expected_motion_time(env.config, point)
+    motion_bar = bar("retrieving", total=round(expected, 2), unit="s simulated", decimals=2)
+
+    def on_frame(t: float) -> None:
+        if t > motion_bar.total:  # the estimate was short: grow the total, not past 100 %
+            motion_bar.total = round(t, 2)
+        motion_bar.update(round(t - motion_bar.n, 4))
+
+    env.on_frame = on_frame
+    try:
+        outcome = env.retrieve(point)
+    finally:
+        motion_bar.close()
     out = stage.path
     frames = [(0.0, start_x)] + env.frames
-    write_stage(
-        out / "motion.usd", pile, [x for _, x in frames], [t for t, _ in frames], env.camera
+    colors = garment_colors(pile.num_garments)
+    writer = scene_stage(
+        out / "motion.usd",
+        pile,
+        frames=[x for _, x in frames],
+        times=[t for t, _ in frames],
+        camera=env.camera,
+        colors=colors,
     )
+    add_observation(writer, obs.points, obs.garment_ids, colors=colors)
+    if outcome.grasp_point is not None:
+        grasp = np.asarray(outcome.grasp_point, dtype=np.float64)
+        handle = [(0.0, grasp, True)] + env.handle
+        writer.add_path(
+            "gripper",
+            np.array([p for _, p, _ in handle]),
+            [round(t * FPS) for t, _, _ in handle],
+            active=[a for _, _, a in handle],
+        )
+    writer.save()
 
-    picks = np.unique(np.linspace(0, len(frames) - 1, 6).round().astype(int))
-    tiles = [shade(render_scene(env.camera, pile.fixture, pile.model, frames[i][1])) for i in picks]
-    save_png(out / "strip.png", np.concatenate(tiles, axis=1))
+    target = short = "-"
+    if outcome.target is not None:
+        mesh = pile.garments[outcome.target]
+        target, short = mesh.name, f"g{outcome.target} {mesh.category.value}"
+    verdict = f"outcome: {outcome.reason.value} (target {short})"
+    video_picks = evenly(len(frames), VIDEO_MAX_FRAMES)
+    strip_picks = evenly(len(frames), STRIP_TILES)
+    picks = sorted(set(video_picks) | set(strip_picks))
+    with bar("rendering strip and video", total=len(picks), unit="views") as views_bar:
+        views = render_views(env.camera, pile, frames, picks, on_view=views_bar.update)
+    strip = np.concatenate(
+        [caption(views[i], f"t = {frames[i][0]:.2f} s") for i in strip_picks], axis=1
+    )
+    save_png(out / "strip.png", caption(strip, f"{args.scene} seed {args.seed}: {verdict}"))
+    video = [
+        caption(views[i], f"{args.scene} seed {args.seed}  t = {frames[i][0]:.2f} s  {verdict}")
+        for i in video_picks
+    ]
+    save_gif(out / "motion.gif", video, fps=VIDEO_FPS)
     record = dict(
         scene=args.scene,
         seed=args.seed,
@@ -86,12 +201,11 @@ def _retrieve(args, stage) -> int:
     )
     (out / "outcome.json").write_text(json.dumps(record, indent=2))
     out = stage.commit()
-    target = "-" if outcome.target is None else pile.garments[outcome.target].name
     print(
         f"{args.scene} seed {args.seed}: {outcome.reason.value} (target {target}, "
         f"held {list(outcome.held)}, {outcome.sim_time:.2f} s simulated)"
     )
-    for name in ("motion.usd", "strip.png", "outcome.json"):
+    for name in ("motion.usd", "strip.png", "motion.gif", "outcome.json"):
         print(f"  wrote {out / name}")
     return 0
 

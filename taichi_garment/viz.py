@@ -96,5 +96,52 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
     matplotlib.image.imsave(path, img, format="png")
 
 
+def caption(image: np.ndarray, text: str, *, height: int = 22) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 with a white band of ``height`` px below it holding
+    ``text`` in black (Pillow's default font); returns (H + height, W, 3) uint8."""
+    from PIL import Image, ImageDraw
 
-__all__ = ["NUM_TAB10_COLORS", "garment_colors", "save_png", "shade", "tab10"]
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image must be uint8 of shape (H, W, 3), got {img.dtype} {img.shape}")
+    band = Image.new("RGB", (img.shape[1], int(height)), (255, 255, 255))
+    ImageDraw.Draw(band).text((4, max(0, (int(height) - 11) // 2)), text, fill=(0, 0, 0))
+    return np.concatenate([img, np.asarray(band, dtype=np.uint8)], axis=0)
+
+
+def save_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], *, fps: float = 10.0) -> None:
+    """Write (H, W, 3) uint8 frames as an animated GIF that loops (Pillow), atomically."""
+    from PIL import Image
+
+    from taichi_garment.atomic import atomic_path
+
+    if len(frames) == 0:
+        raise ValueError("a GIF needs at least one frame")
+    if not (np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be > 0, got {fps!r}")
+    images, shape = [], np.asarray(frames[0]).shape
+    for f in frames:
+        a = np.asarray(f)
+        if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or a.shape != shape:
+            raise ValueError("frames must be uint8 (H, W, 3) images of one size")
+        images.append(Image.fromarray(a))
+    with atomic_path(path, keep_suffix=True) as tmp:
+        images[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=max(20, round(1000 / fps)),
+            loop=0,
+        )
+
+
+__all__ = [
+    "NUM_TAB10_COLORS",
+    "caption",
+    "garment_colors",
+    "save_gif",
+    "save_png",
+    "shade",
+    "tab10",
+]

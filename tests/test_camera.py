@@ -346,3 +346,24 @@ def test_shade_and_save_png(ti_cpu, renders_dir):
     assert path.stat().st_size > 0
     with pytest.raises(ValueError, match="uint8"):
         viz.save_png(path, img.astype(float))
+
+
+def test_caption_and_gif(tmp_path):
+    from PIL import Image
+
+    img = np.full((40, 60, 3), 200, np.uint8)
+    out = viz.caption(img, "t = 1.25 s  success", height=16)
+    assert out.shape == (56, 60, 3) and np.array_equal(out[:40], img)
+    band = out[40:]
+    assert band.min() < 100 and band.max() == 255  # dark text on a white band
+    frames = [viz.caption(np.full((40, 60, 3), 20 * k, np.uint8), f"t = {k}") for k in range(4)]
+    path = tmp_path / "v.gif"
+    viz.save_gif(path, frames, fps=10)
+    with Image.open(path) as gif:
+        assert gif.n_frames == 4 and gif.size == (60, 62) and gif.info["duration"] == 100
+        assert gif.info["loop"] == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["v.gif"]
+    with pytest.raises(ValueError, match="one size"):
+        viz.save_gif(path, [frames[0], frames[1][:30]])
+    with pytest.raises(ValueError, match="at least one"):
+        viz.save_gif(path, [])
