@@ -98,14 +98,20 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
 
 def caption(image: np.ndarray, text: str, *, height: int = 22) -> np.ndarray:
     """``image`` (H, W, 3) uint8 with a white band of ``height`` px below it holding
-    ``text`` in black (Pillow's default font); returns (H + height, W, 3) uint8."""
-    from PIL import Image, ImageDraw
+    ``text`` in black (Pillow's default font, 2/3 of the band high); returns
+    (H + height, W, 3) uint8."""
+    from PIL import Image, ImageDraw, ImageFont
 
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image must be uint8 of shape (H, W, 3), got {img.dtype} {img.shape}")
+    size = max(8, int(height) * 2 // 3)
+    try:
+        font = ImageFont.load_default(size=size)  # Pillow >= 10.1: a scalable font
+    except TypeError:
+        font = ImageFont.load_default()
     band = Image.new("RGB", (img.shape[1], int(height)), (255, 255, 255))
-    ImageDraw.Draw(band).text((4, max(0, (int(height) - 11) // 2)), text, fill=(0, 0, 0))
+    ImageDraw.Draw(band).text((4, (int(height) - size) // 2), text, fill=(0, 0, 0), font=font)
     return np.concatenate([img, np.asarray(band, dtype=np.uint8)], axis=0)
 
 

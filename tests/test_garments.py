@@ -442,3 +442,26 @@ def test_cli_rerun_replaces_the_old_folder_and_a_failed_run_keeps_it(tmp_path, m
         cli.main(args[:-1] + ["top"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sheets"]  # no staging left behind
     assert not (out / "top-seed0.obj").exists()  # the old run is untouched
+
+
+def test_drop_over_a_ball_drapes(ti_cpu, tmp_path):
+    from taichi_garment.garments import drop_on_floor
+    from taichi_garment.garments.cli import DROP_STAND, render_contact_sheet
+
+    top = GarmentCategory.TOP
+    mesh = make_garment(top, seed=0, resolution=2.0 * spec(top).default_resolution)
+    flat, draped = (
+        drop_on_floor([mesh], seconds=1.5, seed=3, stand=s)[0] for s in (0.0, DROP_STAND)
+    )
+    assert flat.stand is None and flat.positions[:, 2].max() < 0.1
+    x, y, z, r = draped.stand
+    assert draped.finite and draped.max_speed < 0.5
+    # Over the ball, not flat: it rises to the ball's top and hangs down towards the floor.
+    assert draped.positions[:, 2].max() > 2 * r and draped.positions[:, 2].min() < r
+    extent = np.ptp(draped.positions[:, :2], axis=0)
+    assert extent.min() < 0.95 * np.ptp(flat.positions[:, :2], axis=0).max()
+    sheet = render_contact_sheet(
+        [mesh], tmp_path / "s.png", dropped=[draped.positions], stands=[draped.stand],
+        seeds_per_row=1,
+    )  # fmt: skip
+    assert sheet.stat().st_size > 5_000

@@ -2,7 +2,7 @@
 
 Writes ``<out>/<name>.obj`` (rest shape), ``<out>/contact_sheet.png`` (rows: categories;
 per seed the flat garment seen from above and, unless ``--no-sim``, the same garment after
-a drop onto the floor) and ``<out>/summary.json``.
+a drop over a ball on the floor, draped) and ``<out>/summary.json``.
 """
 
 from __future__ import annotations
@@ -38,6 +38,10 @@ from taichi_garment.validation import (
 DEFAULT_OUT = pathlib.Path("renders/garments")
 _SUMMARY = "summary.json"  # also marks a folder as an earlier output of this command
 _SHEET = "contact_sheet.png"
+DROP_STAND = 0.35
+"""The contact sheet's drops land over a ball this many times the garment's half-extent
+in radius (:func:`~taichi_garment.garments.drop.stand_for`), so the dropped column shows
+the garment draped, not lying as flat as the flat column."""
 
 _PALETTE = (
     "#4C72B0",
@@ -53,9 +57,10 @@ _PALETTE = (
 )
 
 
-def _draw(ax, mesh: GarmentMesh, positions: np.ndarray, title: str) -> None:
+def _draw(ax, mesh: GarmentMesh, positions: np.ndarray, title: str, ball=None) -> None:
     from matplotlib.collections import PolyCollection
     from matplotlib.colors import to_rgb
+    from matplotlib.patches import Circle
 
     x = np.asarray(positions, dtype=np.float64)
     tri = mesh.triangles
@@ -69,8 +74,13 @@ def _draw(ax, mesh: GarmentMesh, positions: np.ndarray, title: str) -> None:
     base = np.array([to_rgb(_PALETTE[r % len(_PALETTE)]) for r in range(nreg)])[region]
     colour = np.clip(base * (0.45 + 0.55 * nz)[:, None], 0, 1)
     polys = np.stack([a, b, c], axis=1)[order, :, :2]
+    if ball is not None:  # (x, y, z, radius) m: what the garment was dropped over
+        ax.add_patch(Circle(ball[:2], ball[3], facecolor="0.8", edgecolor="0.5", lw=0.5))
     ax.add_collection(PolyCollection(polys, facecolors=colour[order], edgecolors="none"))
     lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
+    if ball is not None:
+        lo = np.minimum(lo, np.asarray(ball[:2]) - ball[3])
+        hi = np.maximum(hi, np.asarray(ball[:2]) + ball[3])
     pad = 0.05 * float(np.max(hi - lo))
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
@@ -87,6 +97,7 @@ def render_contact_sheet(
     path: str | pathlib.Path,
     *,
     dropped: Sequence[np.ndarray] | None = None,
+    stands: Sequence[tuple[float, float, float, float]] | None = None,
     seeds_per_row: int = 3,
     sim_seconds: float = 2.0,
     dpi: int = 110,
@@ -97,6 +108,7 @@ def render_contact_sheet(
         meshes: garments in row-major order (``seeds_per_row`` per category).
         path: output .png.
         dropped: per mesh, (V, 3) positions after the drop, m (or None for flat only).
+        stands: per mesh, the ball (x, y, z, radius) m it was dropped over, drawn under it.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -114,7 +126,9 @@ def render_contact_sheet(
         _draw(ax, mesh, mesh.vertices, f"{mesh.name}\n{mesh.num_particles} p, {size}")
         if dropped is not None:
             ax = fig.add_subplot(rows, cols, r * cols + s * per + 2)
-            _draw(ax, mesh, dropped[k], f"after {sim_seconds:g} s drop")
+            ball = None if stands is None else stands[k]
+            how = "drop" if ball is None else "drop over a ball"
+            _draw(ax, mesh, dropped[k], f"after {sim_seconds:g} s {how}", ball)
     fig.tight_layout()
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -221,13 +235,16 @@ def _generate(args, stage: OutputStage) -> int:
             return fail(str(err))
         mesh.export(stage.path / f"{mesh.name}.obj")
         meshes.append(mesh)
-    dropped, results = None, None
+    dropped, results, stands = None, None, None
     if not args.no_sim:
         from taichi_garment.garments.drop import drop_on_floor
 
         t0 = time.perf_counter()
-        results = drop_on_floor(meshes, seconds=args.seconds, arch=args.arch, progress=True)
+        results = drop_on_floor(
+            meshes, seconds=args.seconds, arch=args.arch, progress=True, stand=DROP_STAND
+        )
         dropped = [r.positions for r in results]
+        stands = [r.stand for r in results]
         print(
             f"drop: {sum(m.num_particles for m in meshes)} particles, {args.seconds:g} s "
             f"simulated in {time.perf_counter() - t0:.1f} s wall",
@@ -237,6 +254,7 @@ def _generate(args, stage: OutputStage) -> int:
         meshes,
         stage.path / _SHEET,
         dropped=dropped,
+        stands=stands,
         seeds_per_row=args.seeds,
         sim_seconds=args.seconds,
     )

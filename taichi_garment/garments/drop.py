@@ -10,6 +10,7 @@ import numpy as np
 
 from taichi_garment.garments.materials import material_for
 from taichi_garment.garments.mesh import GarmentMesh
+from taichi_garment.geometry.transform import Transform
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -28,6 +29,7 @@ class DropResult:
         final_stretch: largest edge strain at the end (the settled state).
         min_z: lowest particle at the end, m.
         finite: False if any position became NaN/inf.
+        stand: (x, y, z, radius) m of the ball it was dropped over (None: floor only).
     """
 
     name: str
@@ -38,6 +40,7 @@ class DropResult:
     final_stretch: float
     min_z: float
     finite: bool
+    stand: tuple[float, float, float, float] | None = None
 
 
 #: Substeps per frame for drops (see ``drop_on_floor``'s ``config``).
@@ -57,10 +60,12 @@ def place_for_drop(
     tilt_deg: tuple[float, float] = (10.0, 35.0),
     spacing: float = 0.3,
     seed: int = 0,
+    stand: float = 0.0,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Initial poses for a drop: each garment tilted about a random horizontal axis by an
     angle drawn from ``tilt_deg`` (deg), laid out in a row along x ``spacing`` m apart
-    (no overlap in x-y), lowest point ``height`` m above z = 0.
+    (no overlap in x-y), lowest point ``height`` m above z = 0 (above the top of its
+    ball, see :func:`stand_for`, when ``stand`` > 0).
 
     Returns:
         per garment (positions (V, 3) m, offset (3,) m).
@@ -73,10 +78,22 @@ def place_for_drop(
         r = _rotation(np.array([math.cos(phi), math.sin(phi), 0.0]), tilt)
         x = mesh.vertices @ r.T
         radius = float(np.linalg.norm(x[:, :2], axis=1).max())
-        offset = np.array([cursor + radius, 0.0, height - float(x[:, 2].min())])
+        top = 2.0 * stand * radius
+        offset = np.array([cursor + radius, 0.0, top + height - float(x[:, 2].min())])
         cursor += 2.0 * radius + spacing
         out.append((x + offset, offset))
     return out
+
+
+def stand_for(positions: np.ndarray, stand: float) -> tuple[float, float, float, float]:
+    """The ball a garment posed by :func:`place_for_drop` drapes over: (x, y, z, radius)
+    m, resting on the floor under the garment's x-y centre, radius ``stand`` times the
+    garment's x-y half-extent."""
+    x = np.asarray(positions, dtype=np.float64)
+    centre = 0.5 * (x[:, :2].min(axis=0) + x[:, :2].max(axis=0))
+    half = float(np.linalg.norm(x[:, :2] - centre, axis=1).max())
+    r = stand * half
+    return float(centre[0]), float(centre[1]), r, r
 
 
 def _strain(mesh: GarmentMesh, edges: np.ndarray, rest: np.ndarray, x: np.ndarray) -> float:
@@ -96,6 +113,7 @@ def drop_on_floor(
     config=None,
     arch: str = "cpu",
     progress: bool = False,
+    stand: float = 0.0,
 ) -> list[DropResult]:
     """Simulate ``meshes`` falling onto the plane z = 0 for ``seconds`` s, all in one model.
 
@@ -112,6 +130,9 @@ def drop_on_floor(
             springs hold it for good (edges stay >50 % stretched).
         arch: passed to ``taichi_garment.ensure_init`` if Taichi is not yet initialised.
         progress: show a tqdm bar over frames.
+        stand: > 0 drops each garment over a ball on the floor (radius ``stand`` times
+            the garment's half-extent, :func:`stand_for`) so that it drapes; 0: the flat
+            floor only.
 
     Returns:
         one :class:`DropResult` per mesh, in order.
@@ -131,10 +152,19 @@ def drop_on_floor(
     if len(materials) != len(meshes):
         raise ValueError(f"got {len(materials)} materials for {len(meshes)} garments")
     tg.ensure_init(arch)
-    poses = place_for_drop(meshes, height=height, tilt_deg=tilt_deg, seed=seed)
+    if not (math.isfinite(stand) and 0.0 <= stand < 1.0):
+        raise ValueError(f"stand must be in [0, 1), got {stand!r}")
+    poses = place_for_drop(meshes, height=height, tilt_deg=tilt_deg, seed=seed, stand=stand)
     builder = tg.ModelBuilder()
-    for mesh, (x0, _), mat in zip(meshes, poses, materials):
+    stands = [stand_for(x0, stand) if stand > 0 else None for x0, _ in poses]
+    for k, (mesh, (x0, _), mat) in enumerate(zip(meshes, poses, materials)):
         builder.add_cloth(x0, mesh.triangles, material=mat, name=mesh.name)
+        if stands[k] is not None:
+            cx, cy, cz, r = stands[k]
+            ball = tg.colliders.Sphere(radius=r, transform=Transform(position=(cx, cy, cz)))
+            builder.add_collider(
+                tg.colliders.Collider(ball, friction=floor_friction, name=f"stand{k}")
+            )
     builder.add_collider(
         tg.colliders.Collider(
             tg.colliders.Plane(normal=(0.0, 0.0, 1.0), offset=0.0),
@@ -188,6 +218,7 @@ def drop_on_floor(
                 final_stretch=_strain(m, edges[g], rest[g], xg) if ok else math.inf,
                 min_z=float(xg[:, 2].min()) if ok else math.nan,
                 finite=ok,
+                stand=stands[g],
             )
         )
     return results
