@@ -465,3 +465,18 @@ def test_drop_over_a_ball_drapes(ti_cpu, tmp_path):
         seeds_per_row=1,
     )  # fmt: skip
     assert sheet.stat().st_size > 5_000
+
+
+def test_obj_face_index_zero_and_nan_vertices_are_reported(tmp_path):
+    square = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\n"
+    (tmp_path / "zero.obj").write_text(square + "f 0 1 2\nf 2 3 4\n")
+    _one_line_error(tmp_path / "zero.obj", "face index 0 on line 5 ('f 0 1 2')")
+    (tmp_path / "zero_vt.obj").write_text(square + "vt 0 0\nf 1/1 2/0 3/1\n")
+    _one_line_error(tmp_path / "zero_vt.obj", "OBJ vertex indices start at 1")
+    # A strip of 4 triangles plus one on a NaN vertex: that one is dropped and counted.
+    strip = "".join(f"v {x} {y} 0\n" for x in range(3) for y in range(2)) + "v nan 0 0\n"
+    strip += "f 1 2 3\nf 2 4 3\nf 3 4 5\nf 4 6 5\nf 5 6 7\n"
+    (tmp_path / "nan.obj").write_text(strip)
+    g = load_garment(tmp_path / "nan.obj")
+    assert g.num_triangles == 4 and g.source.dropped_nonfinite_faces == 1
+    assert g.source.dropped_degenerate_faces == 0

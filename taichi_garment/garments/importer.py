@@ -1,9 +1,10 @@
 """Load external garment meshes (ClothesNet-style .obj/.ply/.glb/.gltf/.stl, and USD).
 
-Cleaning, in order: drop non-finite vertices, triangulate polygons, apply the scale, merge
-duplicate vertices, drop degenerate and duplicate faces, remove faces on edges shared by more
-than two faces, keep the largest edge-connected component, make the winding consistent and
-outward, optionally split long edges to a target length. Every step is counted in the
+Cleaning, in order: refuse an OBJ face index 0 (OBJ counts from 1), triangulate polygons,
+drop faces on non-finite vertices, apply the scale, merge duplicate vertices, drop degenerate
+and duplicate faces, remove faces on edges shared by more than two faces, keep the largest
+edge-connected component, make the winding consistent and outward, optionally split long
+edges to a target length. Every step is counted in the
 :class:`ImportReport` attached as ``GarmentMesh.source``.
 
 Scale rule (``scale="auto"``): ClothesNet raw files are ~100x too large (centimetre-like
@@ -133,6 +134,24 @@ def _read_usd(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
     if not verts:
         raise _fail(path, "no UsdGeom.Mesh with points and faces in the stage")
     return np.concatenate(verts) * mpu, np.concatenate(faces)
+
+
+def _check_obj_indices(path: pathlib.Path) -> None:
+    """Refuse an OBJ face with index 0: OBJ counts from 1 (negative: from the end), and a
+    0 would silently point at another vertex once read."""
+    with open(path, "rb") as fh:
+        for number, line in enumerate(fh, start=1):
+            if not line.startswith((b"f ", b"f\t")):
+                continue
+            for token in line.split()[1:]:
+                if token.startswith(b"#"):
+                    break
+                if any(part == b"0" for part in token.split(b"/")):
+                    raise _fail(
+                        path,
+                        f"face index 0 on line {number} ({line.decode(errors='replace').strip()!r})"
+                        ": OBJ vertex indices start at 1",
+                    )
 
 
 def _read_trimesh(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
@@ -393,12 +412,15 @@ def load_garment(
     if size == 0:
         raise _fail(path, "file is empty")
 
+    if suffix == ".obj":
+        _check_obj_indices(path)
     v, f = _read_usd(path) if suffix in USD_SUFFIXES else _read_trimesh(path)
     n_in_v, n_in_f = len(v), len(f)
     if n_in_f == 0:
         raise _fail(path, "mesh has no faces" if n_in_v else "no mesh data (no vertices/faces)")
     finite = np.isfinite(v).all(axis=1)
     f = f[finite[f].all(axis=1)]
+    n_nonfinite = n_in_f - len(f)
     if len(f) == 0:
         raise _fail(path, "all faces touch non-finite vertices")
     used = np.unique(f)
@@ -460,6 +482,7 @@ def load_garment(
         input_vertices=n_in_v,
         input_faces=n_in_f,
         merged_vertices=merged,
+        dropped_nonfinite_faces=int(n_nonfinite),
         dropped_degenerate_faces=int(degenerate.sum()),
         dropped_duplicate_faces=int(n_dup),
         dropped_nonmanifold_faces=int(n_nonmanifold),

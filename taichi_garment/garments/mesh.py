@@ -46,6 +46,7 @@ class ImportReport:
         scale: factor applied to the file's coordinates (after the USD metersPerUnit).
         input_vertices, input_faces: counts as read (faces after polygon triangulation).
         merged_vertices: vertices removed by merging duplicates.
+        dropped_nonfinite_faces: faces dropped because a vertex has a NaN or inf coordinate.
         dropped_degenerate_faces: faces with repeated vertices or ~zero area.
         dropped_duplicate_faces: faces repeating another face's vertex set.
         dropped_nonmanifold_faces: faces removed to make every edge shared by <= 2 faces.
@@ -62,6 +63,7 @@ class ImportReport:
     input_faces: int
     merged_vertices: int = 0
     dropped_degenerate_faces: int = 0
+    dropped_nonfinite_faces: int = 0
     dropped_duplicate_faces: int = 0
     dropped_nonmanifold_faces: int = 0
     components: int = 1
