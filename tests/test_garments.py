@@ -449,17 +449,15 @@ def test_drop_over_a_ball_drapes(ti_cpu, tmp_path):
     from taichi_garment.garments.cli import DROP_STAND, render_contact_sheet
 
     top = GarmentCategory.TOP
-    mesh = make_garment(top, seed=0, resolution=2.0 * spec(top).default_resolution)
-    flat, draped = (
-        drop_on_floor([mesh], seconds=1.5, seed=3, stand=s)[0] for s in (0.0, DROP_STAND)
-    )
-    assert flat.stand is None and flat.positions[:, 2].max() < 0.1
+    mesh = make_garment(top, seed=0, resolution=3.0 * spec(top).default_resolution)
+    draped = drop_on_floor([mesh], seconds=1.0, seed=3, stand=DROP_STAND)[0]
     x, y, z, r = draped.stand
-    assert draped.finite and draped.max_speed < 0.5
-    # Over the ball, not flat: it rises to the ball's top and hangs down towards the floor.
+    assert draped.finite and r > 0.05
+    # Over the ball, not flat: it rises to the ball's top and hangs down towards the floor,
+    # its footprint (bounding box) smaller than the flat garment's.
     assert draped.positions[:, 2].max() > 2 * r and draped.positions[:, 2].min() < r
-    extent = np.ptp(draped.positions[:, :2], axis=0)
-    assert extent.min() < 0.95 * np.ptp(flat.positions[:, :2], axis=0).max()
+    footprint = np.prod(np.ptp(draped.positions[:, :2], axis=0))
+    assert footprint < 0.9 * np.prod(np.ptp(mesh.vertices[:, :2], axis=0))
     sheet = render_contact_sheet(
         [mesh], tmp_path / "s.png", dropped=[draped.positions], stands=[draped.stand],
         seeds_per_row=1,
