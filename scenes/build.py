@@ -275,7 +275,9 @@ def pile_progress(desc: str):
     b = bar(desc, total=1, unit="stages")
 
     def progress(line: str, done: int, total: int | None) -> None:
-        if total is not None and total != b.total:
+        if done == 0:  # a new attempt: restart the clock, so the ETA is this attempt's
+            b.reset(total=b.total if total is None else total)
+        elif total is not None and total != b.total:
             b.total = total
         b.n = done
         b.set_postfix_str(line[:60], refresh=False)
