@@ -237,8 +237,12 @@ def _generate(args, stage: OutputStage) -> int:
         meshes.append(mesh)
     dropped, results, stands = None, None, None
     if not args.no_sim:
+        import taichi_garment as tg
         from taichi_garment.garments.drop import drop_on_floor
+        from taichi_garment.progress import note_first_compile
 
+        tg.ensure_init(args.arch)
+        note_first_compile()
         t0 = time.perf_counter()
         results = drop_on_floor(
             meshes, seconds=args.seconds, arch=args.arch, progress=True, stand=DROP_STAND
