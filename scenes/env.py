@@ -138,9 +138,14 @@ class GarmentPileEnv:
         self.retrieved: list[int] = []
         self._gripper = None
         self._judge: Judge | None = None
-        # Set record_every > 0 to keep (time s, positions (N,3)) every k frames of actions.
+        # Set record_every > 0 to keep (time s, positions (N,3)) every k frames of actions in
+        # ``frames``, and (time s, gripper handle (3,) m, holding) of the same frames in
+        # ``handle_frames``.
         self.record_every = 0
         self.frames: list[tuple[float, np.ndarray]] = []
+        self.handle_frames: list[tuple[float, np.ndarray, bool]] = []
+        # Called with the simulated time (s) after every frame of an action (progress bars).
+        self.on_frame = None
         self._frame_count = 0
 
     # Episode ---------------------------------------------------------------------------
@@ -210,7 +215,11 @@ class GarmentPileEnv:
     def _record(self, state, t: float) -> None:
         if self.record_every and self._frame_count % self.record_every == 0:
             self.frames.append((t, state.positions()))
+            g = self._gripper
+            self.handle_frames.append((t, np.array(g.position, dtype=np.float64), g.active))
         self._frame_count += 1
+        if self.on_frame is not None:
+            self.on_frame(t)
 
     def snapshot(self) -> EnvSnapshot:
         pile = self._pile()
@@ -319,7 +328,7 @@ class GarmentPileEnv:
     def _waypoints(self, kind: ActionKind, grasp: np.ndarray, place) -> list[np.ndarray]:
         rc = self.config.retrieval
         if kind is ActionKind.RETRIEVE:
-            return _resolve_waypoints(grasp, rc.waypoints)
+            return resolve_waypoints(grasp, rc.waypoints)
         lift = rc.place_lift
         return [grasp + (0, 0, lift), place + (0, 0, lift), place + (0, 0, 0.03)]
 
@@ -419,7 +428,7 @@ class _Motion:
 LOWER_REST_FRAMES = 5
 
 
-def _resolve_waypoints(start: np.ndarray, waypoints) -> list[np.ndarray]:
+def resolve_waypoints(start: np.ndarray, waypoints) -> list[np.ndarray]:
     """Fill each ``None`` coordinate from the previous waypoint (the grasp point first)."""
     out, current = [], np.asarray(start, dtype=np.float64)
     for wp in waypoints:

@@ -47,36 +47,14 @@ def main(argv=None) -> int:
         return _retrieve(args, stage)
 
 
-def _tracked_env_class():
-    from scenes.env import GarmentPileEnv
-
-    class TrackedEnv(GarmentPileEnv):
-        """Keeps the gripper handle (time s, position (3,) m, holding) with every recorded
-        frame, and reports each simulated frame to ``on_frame`` (the progress bar)."""
-
-        handle: list[tuple[float, np.ndarray, bool]]
-        on_frame = None
-
-        def _record(self, state, t: float) -> None:
-            count = len(self.frames)
-            super()._record(state, t)
-            if len(self.frames) > count:
-                g = self.pile.control.grippers[0]
-                self.handle.append((t, np.array(g.position, dtype=np.float64), bool(g.active)))
-            if self.on_frame is not None:
-                self.on_frame(t)
-
-    return TrackedEnv
-
-
 def expected_motion_time(config, point) -> float:
     """Simulated s a retrieval from ``point`` takes: the waypoints' path at the gripper
     speed, then the settle after the release (an estimate: the grasp snaps to the pile,
     and a carry that touches the floor stops early)."""
-    from scenes.env import _resolve_waypoints
+    from scenes.env import resolve_waypoints
 
     rc = config.retrieval
-    path = [np.asarray(point, dtype=np.float64)] + _resolve_waypoints(point, rc.waypoints)
+    path = [np.asarray(point, dtype=np.float64)] + resolve_waypoints(point, rc.waypoints)
     length = sum(float(np.linalg.norm(b - a)) for a, b in zip(path, path[1:]))
     return length / rc.speed + rc.release_settle_time
 
@@ -105,6 +83,7 @@ def _retrieve(args, stage) -> int:
     import taichi_garment as tg
     from scenes.build import FPS, add_observation, pile_progress, scene_stage
     from scenes.cli import fail
+    from scenes.env import GarmentPileEnv
     from scenes.pile import PileError, reporting_to
     from taichi_garment.progress import bar, note_first_compile
     from taichi_garment.viz import caption, garment_colors, save_gif, save_png
@@ -114,7 +93,7 @@ def _retrieve(args, stage) -> int:
     except (RuntimeError, ValueError) as err:
         return fail(str(err))
     note_first_compile()
-    env = _tracked_env_class()(
+    env = GarmentPileEnv(
         args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution
     )
     pile_bar, progress = pile_progress(f"building {args.scene} pile")
@@ -131,7 +110,7 @@ def _retrieve(args, stage) -> int:
         point = obs.points[rng.integers(len(obs.points))].astype(float)
     pile = env.pile
     start_x = pile.state.positions()
-    env.record_every, env.handle = RECORD_EVERY, []
+    env.record_every = RECORD_EVERY
     expected = expected_motion_time(env.config, point)
     motion_bar = bar("retrieving", total=round(expected, 2), unit="s simulated", decimals=2)
 
@@ -159,7 +138,7 @@ def _retrieve(args, stage) -> int:
     add_observation(writer, obs.points, obs.garment_ids, colors=colors)
     if outcome.grasp_point is not None:
         grasp = np.asarray(outcome.grasp_point, dtype=np.float64)
-        handle = [(0.0, grasp, True)] + env.handle
+        handle = [(0.0, grasp, True)] + env.handle_frames
         writer.add_path(
             "gripper",
             np.array([p for _, p, _ in handle]),

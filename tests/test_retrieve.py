@@ -16,14 +16,13 @@ def test_retrieval_helpers():
     assert t > rc.release_settle_time and np.isfinite(t)
 
 
-def test_tracked_env_keeps_the_handle_with_each_recorded_frame():
-    from scenes.retrieve import _tracked_env_class
+def test_env_records_the_handle_with_each_recorded_frame():
+    from scenes.env import GarmentPileEnv
 
-    cls = _tracked_env_class()
-    env = cls.__new__(cls)  # no pile needed: only the recording hook is exercised
+    env = GarmentPileEnv.__new__(GarmentPileEnv)  # no pile: only the recording hook runs
     gripper = types.SimpleNamespace(position=np.zeros(3), active=True)
-    env.pile = types.SimpleNamespace(control=types.SimpleNamespace(grippers=[gripper]))
-    env.record_every, env.frames, env._frame_count, env.handle = 2, [], 0, []
+    env._gripper = gripper
+    env.record_every, env.frames, env._frame_count, env.handle_frames = 2, [], 0, []
     seen = []
     env.on_frame = seen.append
     state = types.SimpleNamespace(positions=lambda: np.zeros((1, 3), np.float32))
@@ -32,6 +31,6 @@ def test_tracked_env_keeps_the_handle_with_each_recorded_frame():
         gripper.active = k < 4
         env._record(state, k / 60)
     assert len(seen) == 5  # every frame reaches the progress bar
-    assert [t for t, _ in env.frames] == [t for t, _, _ in env.handle] == [0, 2 / 60, 4 / 60]
-    np.testing.assert_allclose(env.handle[1][1], [0.2, 0.0, 0.5])
-    assert [a for _, _, a in env.handle] == [True, True, False]
+    assert [t for t, _ in env.frames] == [t for t, _, _ in env.handle_frames] == [0, 2 / 60, 4 / 60]
+    np.testing.assert_allclose(env.handle_frames[1][1], [0.2, 0.0, 0.5])
+    assert [a for _, _, a in env.handle_frames] == [True, True, False]
