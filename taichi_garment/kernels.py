@@ -246,11 +246,6 @@ def _excluded(i, j, excl_offsets: ti.template(), excl_indices: ti.template()):
     return found
 
 
-# Same-garment pairs closer than this fraction of their contact distance in the rest
-# shape are no contact pairs (neighbours across a seam: they would push the seam apart).
-MIN_REST_FRACTION = 0.25
-
-
 @ti.func
 def _may_collide(
     i, j, gi, gj, reach, rest: ti.template(), excl_offsets: ti.template(),
@@ -258,10 +253,10 @@ def _may_collide(
 ):
     """Whether enabled particle j (garment gj) is a contact partner of i (garment gi):
     another particle, and if of the same garment, neither joined to i by a spring nor
-    closer than MIN_REST_FRACTION of the contact distance ``reach`` m at rest."""
+    closer than the contact distance ``reach`` m at rest."""
     ok = j != i
     if ok and gi == gj:
-        if (rest[i] - rest[j]).norm() < MIN_REST_FRACTION * reach:
+        if (rest[i] - rest[j]).norm() < reach:
             ok = False
         elif _excluded(i, j, excl_offsets, excl_indices):
             ok = False
@@ -269,16 +264,10 @@ def _may_collide(
 
 
 @ti.func
-def _pair_distance(i, j, gi, gj, ri, rj, rest: ti.template()):
-    """Contact distance (m) of a pair: 2 max(r_i, r_j) (the coarser sheet's gaps decide,
-    see builder.ModelBuilder), but for two particles of one garment never more than their
-    rest distance. Such pairs (the front and back of a garment near a seam, where the
-    layers taper together) used to be left out and passed through each other; held at
-    their rest distance they cannot, and the rest shape is still free of contact force."""
-    d = 2.0 * ti.max(ri, rj)
-    if gi == gj:
-        d = ti.min(d, (rest[i] - rest[j]).norm())
-    return d
+def _pair_distance(ri, rj):
+    """Contact distance (m) of a pair of particles of contact radii ri, rj m:
+    2 max(ri, rj), the coarser sheet's gaps decide (see builder.ModelBuilder)."""
+    return 2.0 * ti.max(ri, rj)
 
 
 @ti.func
@@ -324,7 +313,7 @@ def _scan_run(
     """Append the partners of i among bucket slots [first, last) to its row (sorted later)."""
     for slot in range(first, last):
         q = bucket_points[slot]
-        reach = 2.0 * ti.max(ri, q[3])  # see builder.ModelBuilder
+        reach = _pair_distance(ri, q[3])
         d = xi - ti.Vector([q[0], q[1], q[2]])
         within = reach + margin
         if d.dot(d) < within * within:
@@ -487,8 +476,7 @@ def build_neighbors(
                 count = _sort_row(i, count, nbr)
                 for k in range(count):
                     j = nbr[i, k]
-                    nbr_dist[i, k] = _pair_distance(i, j, garment[i], garment[j], radius[i],
-                                                    radius[j], rest)
+                    nbr_dist[i, k] = _pair_distance(radius[i], radius[j])
         nbr_count[i] = ti.min(count, nbr.shape[1])
     _measure_positions(x, enabled, spread, spread_starts, boxes)
 
