@@ -63,6 +63,13 @@ from typing import Any
 
 import numpy as np
 
+from scenes.config import (
+    DEFAULT_ARCH,
+    GARMENT_COUNT_RANGE,
+    MIN_OBSERVATION_POINTS,
+    OBSERVATION_POINTS,
+    RESOLUTION_RANGE_M,
+)
 from taichi_garment.atomic import atomic_write_text
 
 from .data import (
@@ -137,8 +144,8 @@ class CollectConfig:
     garments: int | None = None
     resolution: float | None = None
     categories: tuple[str, ...] | None = None
-    num_points: int = 4096
-    arch: str = "cpu"
+    num_points: int = OBSERVATION_POINTS
+    arch: str = DEFAULT_ARCH
     threads_per_worker: int | None = None  # None: cores / workers
     max_piles: int | None = None
     chain: bool = True  # retrievals also from the smaller piles after a success
@@ -166,10 +173,13 @@ class CollectConfig:
             raise CollectError("--address is for --backend ray")
         if self.seed < 0:
             raise CollectError(f"--seed must be >= 0, got {self.seed}")
-        if self.garments is not None and not 1 <= self.garments <= 9:
-            raise CollectError(f"--garments must be in [1, 9], got {self.garments}")
-        if self.resolution is not None and not 0.005 <= self.resolution <= 0.2:
-            raise CollectError(f"--resolution must be in [0.005, 0.2] m, got {self.resolution}")
+        g_lo, g_hi = GARMENT_COUNT_RANGE
+        if self.garments is not None and not g_lo <= self.garments <= g_hi:
+            raise CollectError(f"--garments must be in [{g_lo}, {g_hi}], got {self.garments}")
+        r_lo, r_hi = RESOLUTION_RANGE_M
+        if self.resolution is not None and not r_lo <= self.resolution <= r_hi:
+            raise CollectError(f"--resolution must be in [{r_lo:g}, {r_hi:g}] m, "
+                               f"got {self.resolution}")
         if self.categories is not None:
             from taichi_garment.garments import GarmentCategory
 
@@ -179,8 +189,9 @@ class CollectConfig:
             except ValueError:
                 valid = ", ".join(c.value for c in GarmentCategory)
                 raise CollectError(f"unknown category in {cats}; valid: {valid}") from None
-        if self.num_points < 16:
-            raise CollectError(f"--num-points must be >= 16, got {self.num_points}")
+        if self.num_points < MIN_OBSERVATION_POINTS:
+            raise CollectError(f"--num-points must be >= {MIN_OBSERVATION_POINTS}, "
+                               f"got {self.num_points}")
         if self.threads_per_worker is not None and self.threads_per_worker < 1:
             raise CollectError("--threads-per-worker must be >= 1")
         if self.max_piles is not None and self.max_piles < 1:
@@ -292,7 +303,7 @@ class PileJob:
     resolution: float | None
     categories: tuple[str, ...] | None
     num_points: int
-    arch: str = "cpu"
+    arch: str = DEFAULT_ARCH
     threads: int | None = None
     chain: bool = True
     place_checkpoint: str | None = None
@@ -736,34 +747,55 @@ def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = N
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from scenes.cli import (
+        CommandParser,
+        add_arch_argument,
+        add_categories_argument,
+        add_garments_argument,
+        add_num_points_argument,
+        add_out_argument,
+        add_resolution_argument,
+        add_scene_argument,
+        add_seed_argument,
+        field_default,
+    )
+    from taichi_garment.validation import int_range
+
+    def default(name: str):
+        return field_default(CollectConfig, name)
+
+    p = CommandParser(
         prog="python -m affordance.collect",
         description="Collect retrieval / pick-and-place samples by the random strategy "
                     "(resumable: rerun the same command to continue).")
-    p.add_argument("--scene", required=True, help="scene name (washer, sofa, basket)")
-    p.add_argument("--out", required=True,
-                   help="output directory (DIR/retrieval, DIR/adaptation are written)")
-    p.add_argument("--piles", type=int, required=True, help="number of piles in the run")
-    p.add_argument("--retrievals-per-pile", type=int, default=10,
+    add_scene_argument(p)
+    add_out_argument(p, required=True,
+                     help="output folder (OUT/retrieval, OUT/adaptation are written)")
+    p.add_argument("--piles", type=int_range(1), required=True,
+                   help="accepted piles in the run (a rejected pile is replaced by the next "
+                        "seed)")
+    p.add_argument("--retrievals-per-pile", type=int_range(0),
+                   default=default("retrievals_per_pile"),
                    help="random retrievals per pile (default %(default)s)")
-    p.add_argument("--pick-place-per-pile", type=int, default=0,
+    p.add_argument("--pick-place-per-pile", type=int_range(0),
+                   default=default("pick_place_per_pile"),
                    help="random pick-and-places per pile (default %(default)s)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel workers; 0: every core / every Ray CPU (default 1)")
-    p.add_argument("--backend", default="local", choices=[b.value for b in Backend])
+    p.add_argument("--workers", type=int_range(0), default=default("workers"),
+                   help="parallel workers; 0: every core / every Ray CPU (default %(default)s)")
+    p.add_argument("--backend", default=default("backend").value,
+                   choices=[b.value for b in Backend])
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--seed", type=int, default=0, help="run seed; pile i's seed derives from "
-                   "(seed, i) (default %(default)s)")
-    p.add_argument("--garments", type=int, help="garments per pile (default: the scene's range)")
-    p.add_argument("--resolution", type=float,
-                   help="garment edge length, m (default: per category; 0.04 is coarse)")
-    p.add_argument("--categories", help="comma-separated garment categories to draw from")
-    p.add_argument("--num-points", type=int, default=4096,
-                   help="observed cloud size (default %(default)s)")
-    p.add_argument("--arch", default="cpu", help="Taichi arch of the workers (default cpu)")
-    p.add_argument("--threads-per-worker", type=int, help="Taichi CPU threads per worker "
-                   "(default: cores / workers; 1 on Ray)")
-    p.add_argument("--max-piles", type=int, help="stop after this many new piles")
+    add_seed_argument(p, default=default("seed"),
+                      help="run seed >= 0; pile i's seed derives from (seed, i) "
+                           "(default %(default)s)")
+    add_garments_argument(p)
+    add_resolution_argument(p)
+    add_categories_argument(p)
+    add_num_points_argument(p, default=default("num_points"))
+    add_arch_argument(p)
+    p.add_argument("--threads-per-worker", type=int_range(1), help="Taichi CPU threads per "
+                   "worker (default: cores / workers; 1 on Ray)")
+    p.add_argument("--max-piles", type=int_range(1), help="stop after this many new piles")
     p.add_argument("--no-chain", action="store_true",
                    help="retrievals from the full pile only (default: also from each smaller "
                         "pile reached by a successful retrieval)")
@@ -776,21 +808,24 @@ def _parser() -> argparse.ArgumentParser:
 
 def config_from_args(a: argparse.Namespace) -> CollectConfig:
     return CollectConfig(
-        scene=a.scene, out=a.out, piles=a.piles, retrievals_per_pile=a.retrievals_per_pile,
+        scene=a.scene, out=str(a.out), piles=a.piles,
+        retrievals_per_pile=a.retrievals_per_pile,
         pick_place_per_pile=a.pick_place_per_pile, workers=a.workers or None,
         backend=a.backend, address=a.address, seed=a.seed, garments=a.garments,
         resolution=a.resolution,
-        categories=tuple(c for c in a.categories.split(",") if c) if a.categories else None,
+        categories=tuple(a.categories) if a.categories else None,
         num_points=a.num_points, arch=a.arch, threads_per_worker=a.threads_per_worker,
         max_piles=a.max_piles, chain=not a.no_chain, place_checkpoint=a.place_checkpoint,
         progress=not a.no_progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
+    from scenes.cli import parse_command_line
+
+    a, status = parse_command_line(_parser(), argv)
+    if a is None:
+        return status
     try:
-        if a.workers < 0:
-            raise CollectError(f"--workers must be >= 0, got {a.workers}")
         cfg = config_from_args(a)
         stats = collect(cfg)
     except (CollectError, DataError) as e:

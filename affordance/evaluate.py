@@ -65,6 +65,14 @@ from typing import Any
 
 import numpy as np
 
+from scenes.cli import ALL_SCENES
+from scenes.config import (
+    DEFAULT_ARCH,
+    GARMENT_COUNT_RANGE,
+    MIN_OBSERVATION_POINTS,
+    OBSERVATION_POINTS,
+    RESOLUTION_RANGE_M,
+)
 from taichi_garment.atomic import atomic_write_text
 
 from .modules import PAPER_HIGH_THRESHOLD, AffordanceModel, ModuleKind
@@ -105,7 +113,6 @@ FORMAT_VERSION = 1
 EVAL_SEED_BASE = 10**6
 SEEDS_PER_RUN = 1000
 Z95 = 1.959963984540054  # the standard normal's 0.975 quantile
-SCENES = ("washer", "sofa", "basket")
 MAX_ROUNDS = 3  # the most adaptation rounds any registered policy runs per retrieval
 
 
@@ -152,7 +159,7 @@ class EvalConfig:
     """One evaluation run.
 
     Attributes:
-        scenes: scene names (``all`` expands to washer, sofa, basket).
+        scenes: scene names (``all`` expands to every registered scene).
         policies: registry names (see :func:`affordance.policy.policy_names`).
         episodes: piles per scene; seed: the run's seed (pile seeds, random streams).
         checkpoints: directory of the learned modules (see the module docstring).
@@ -178,9 +185,9 @@ class EvalConfig:
     held_out_category: str | None = None
     novel_shapes: bool = False
     step_budget: int | None = None
-    num_points: int = 4096
+    num_points: int = OBSERVATION_POINTS
     figures: bool = False
-    arch: str = "auto"
+    arch: str = DEFAULT_ARCH
     stage: Stage | None = None  # every learned policy on this stage's modules
     paper_threshold: bool = False  # P_high at the paper's 0.9, not the calibrated threshold
 
@@ -190,9 +197,9 @@ class EvalConfig:
 
         set_ = object.__setattr__
         scenes = tuple(str(s).strip().lower() for s in self.scenes)
-        if "all" in scenes:
-            scenes = SCENES
         valid = scene_names()
+        if ALL_SCENES in scenes:
+            scenes = valid
         for s in scenes:
             if s not in valid:
                 raise EvalError(f"unknown scene {s!r}; valid: {', '.join(valid)}, all")
@@ -207,14 +214,18 @@ class EvalConfig:
         if not 1 <= self.episodes <= SEEDS_PER_RUN:
             raise EvalError(f"episodes must be in [1, {SEEDS_PER_RUN}], got {self.episodes}")
         eval_pile_seed(self.seed, 0)  # validates the seed
-        if self.garments is not None and not 1 <= self.garments <= 9:
-            raise EvalError(f"garments must be in [1, 9], got {self.garments}")
-        if self.resolution is not None and not 0.005 <= self.resolution <= 0.2:
-            raise EvalError(f"resolution must be in [0.005, 0.2] m, got {self.resolution}")
+        g_lo, g_hi = GARMENT_COUNT_RANGE
+        if self.garments is not None and not g_lo <= self.garments <= g_hi:
+            raise EvalError(f"garments must be in [{g_lo}, {g_hi}], got {self.garments}")
+        r_lo, r_hi = RESOLUTION_RANGE_M
+        if self.resolution is not None and not r_lo <= self.resolution <= r_hi:
+            raise EvalError(f"resolution must be in [{r_lo:g}, {r_hi:g}] m, "
+                            f"got {self.resolution}")
         if self.step_budget is not None and self.step_budget < 1:
             raise EvalError(f"step budget must be >= 1, got {self.step_budget}")
-        if self.num_points < 16:
-            raise EvalError(f"num_points must be >= 16, got {self.num_points}")
+        if self.num_points < MIN_OBSERVATION_POINTS:
+            raise EvalError(f"num_points must be >= {MIN_OBSERVATION_POINTS}, "
+                            f"got {self.num_points}")
         if self.stage is not None:
             try:
                 set_(self, "stage", Stage(self.stage))
@@ -689,51 +700,72 @@ def write_report(report: EvalReport, out: os.PathLike | str) -> dict[str, pathli
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from scenes.cli import (
+        CommandParser,
+        add_arch_argument,
+        add_categories_argument,
+        add_garments_argument,
+        add_num_points_argument,
+        add_out_argument,
+        add_resolution_argument,
+        add_scene_argument,
+        add_seed_argument,
+        field_default,
+    )
+    from taichi_garment.validation import int_range
+
+    def default(name: str):
+        return field_default(EvalConfig, name)
+
+    p = CommandParser(
         prog="python -m affordance.evaluate",
         description="Evaluate retrieval policies on held-out garment piles (paired: every "
                     "policy meets the same piles). Pile seed of episode i: 10**6 + S*1000 + i "
                     "(novel shapes: 2*10**6 + ...); training piles use 63-bit hashed seeds.")
-    p.add_argument("--scene", nargs="+", default=["washer"],
-                   help="washer, sofa, basket or all (default washer)")
+    add_scene_argument(p, multiple=True, required=False, default=list(default("scenes")))
     p.add_argument("--policy", nargs="+", required=True, metavar="NAME",
                    help=f"one or more of: {', '.join(policy_names())}")
-    p.add_argument("--episodes", type=int, default=10, help="piles per scene (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="run seed S in [0, 1000) (default 0)")
+    p.add_argument("--episodes", type=int_range(1, SEEDS_PER_RUN), default=default("episodes"),
+                   help="piles per scene (default %(default)s)")
+    add_seed_argument(p, default=default("seed"), hi=EVAL_SEED_BASE // SEEDS_PER_RUN - 1,
+                      help="run seed S in [0, 1000) (default %(default)s)")
     p.add_argument("--checkpoints", metavar="DIR",
                    help="DIR/<scene>/<online|offline>/<module>.pt (or <module>/best.pt)")
-    p.add_argument("--out", default="renders/eval", help="output directory")
-    p.add_argument("--garments", type=int, help="garments per pile (default: the scene's)")
-    p.add_argument("--resolution", type=float, help="garment edge length, m")
-    p.add_argument("--categories", nargs="+", help="restrict garment categories")
+    add_out_argument(p, default=default("out"), help="output folder")
+    add_garments_argument(p)
+    add_resolution_argument(p)
+    add_categories_argument(p, help="restrict the garment categories, e.g. tshirt,scarf")
     split = p.add_mutually_exclusive_group()
     split.add_argument("--held-out-category", metavar="NAME",
                        help="evaluate on piles of this (unseen) category only")
     split.add_argument("--novel-shapes", action="store_true",
                        help="the second disjoint block of held-out pile seeds")
-    p.add_argument("--step-budget", type=int,
+    p.add_argument("--step-budget", type=int_range(1),
                    help="actions per episode (default: 4 x the largest pile)")
-    p.add_argument("--num-points", type=int, default=4096, help="observation size N")
+    add_num_points_argument(p, default=default("num_points"))
     p.add_argument("--figures", action="store_true", help="write figures under OUT/figures")
-    p.add_argument("--arch", default="auto", help="Taichi arch: auto, cpu, cuda")
+    add_arch_argument(p)
     p.add_argument("--stage", choices=[st.value for st in Stage],
                    help="every learned policy on this stage's modules (e.g. offline, for "
                         "runs without the online stage; default: each policy's own)")
     p.add_argument("--paper-threshold", action="store_true",
-                   help="P_high at the paper's fixed 0.9 instead of each retrieval "
-                        "checkpoint's calibrated threshold")
+                   help=f"P_high at the paper's fixed {PAPER_HIGH_THRESHOLD} instead of each "
+                        "retrieval checkpoint's calibrated threshold")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from scenes.cli import parse_command_line
     from scenes.pile import PileError
 
-    a = _parser().parse_args(argv)
+    a, status = parse_command_line(_parser(), argv)
+    if a is None:
+        return status
     try:
         config = EvalConfig(
             scenes=tuple(a.scene), policies=tuple(a.policy), episodes=a.episodes, seed=a.seed,
-            checkpoints=a.checkpoints, out=a.out, garments=a.garments,
+            checkpoints=a.checkpoints, out=str(a.out), garments=a.garments,
             resolution=a.resolution,
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,

@@ -50,6 +50,7 @@ __all__ = [
     "MarginRule",
     "HighThreshold",
     "PAPER_HIGH_THRESHOLD",
+    "PAPER_CALIBRATION_PRECISION",
     "calibrate_high_threshold",
     "build_model",
     "config_class",
@@ -167,8 +168,11 @@ def _pick_indices(points: Tensor, pick: Tensor) -> Tensor:
     return idx
 
 
-# The paper's "high" retrieval score: P_high is the fraction of points above it.
 PAPER_HIGH_THRESHOLD = 0.9
+"""The paper's "high" retrieval score: ``P_high`` is the fraction of points above it."""
+PAPER_CALIBRATION_PRECISION = 0.9
+"""The held-out retrieval precision that a calibrated "high" threshold must reach
+(:func:`calibrate_high_threshold`; the paper's 0.9 read as a precision)."""
 
 
 def high_affordance_ratio(scores: Tensor, threshold: float = PAPER_HIGH_THRESHOLD) -> Tensor:
@@ -208,7 +212,8 @@ class HighThreshold:
         return PAPER_HIGH_THRESHOLD if self.threshold is None else float(self.threshold)
 
 
-def calibrate_high_threshold(scores, labels, *, precision: float = 0.9,
+def calibrate_high_threshold(scores, labels, *,
+                             precision: float = PAPER_CALIBRATION_PRECISION,
                              min_support: int = 5) -> HighThreshold:
     """The lowest threshold ``t`` such that the retrievals scored above ``t`` succeeded with
     at least ``precision`` and there are at least ``min_support`` of them (fewer would be

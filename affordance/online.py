@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .modules import ModuleKind, calibrate_high_threshold
+from .modules import PAPER_CALIBRATION_PRECISION, ModuleKind, calibrate_high_threshold
 
 ONLINE_SEED_BASE = 2_000_000  # online piles never reuse offline (collect) or eval seeds
 
@@ -119,7 +119,7 @@ def online_train(
     env=None,
     progress: Callable[[str], None] | None = None,
     calibration_set: Dataset | None = None,
-    calibration_precision: float = 0.9,
+    calibration_precision: float = PAPER_CALIBRATION_PRECISION,
 ) -> OnlineResult:
     """Fine-tune the retrieval checkpoint at ``model_path`` online; write ``out/online.pt``.
 

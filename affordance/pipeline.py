@@ -22,7 +22,6 @@ Rerunning continues: the collection skips the piles on disk and training resumes
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import io
 import os
@@ -32,10 +31,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from scenes.config import DEFAULT_ARCH, OBSERVATION_POINTS
 from taichi_garment.atomic import atomic_write
 
 from .collect import CollectConfig, CollectError, collect, pile_seed
 from .data import DataError
+from .modules import PAPER_HIGH_THRESHOLD
 
 __all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "run", "save_heatmap", "main"]
 
@@ -64,7 +65,8 @@ class PipelineConfig:
 SMALL = PipelineConfig(piles=4, retrievals_per_pile=10, garments=2, resolution=0.04,
                        num_points=1024, epochs=5, batch_size=8, model_size="tiny")
 PAPER = PipelineConfig(piles=2000, retrievals_per_pile=10, garments=None, resolution=None,
-                       num_points=4096, epochs=120, batch_size=128, model_size="paper")
+                       num_points=OBSERVATION_POINTS, epochs=120, batch_size=128,
+                       model_size="paper")
 
 
 @dataclasses.dataclass
@@ -106,13 +108,13 @@ def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, tit
     atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
-def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int):
+def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int, arch: str = DEFAULT_ARCH):
     """The observation of the first pile after the collected ones that settles."""
     from scenes.env import GarmentPileEnv
     from scenes.pile import PileError
 
     env = GarmentPileEnv(scene, garments=sizes.garments, resolution=sizes.resolution,
-                         arch="cpu", num_points=sizes.num_points)
+                         arch=arch, num_points=sizes.num_points)
     last = None
     for index in range(sizes.piles, sizes.piles + 10):
         s = pile_seed(seed, index)  # index >= piles: never in the training data
@@ -124,7 +126,8 @@ def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int):
 
 
 def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int = 0,
-        workers: int | None = None, progress: bool = True) -> PipelineResult:
+        workers: int | None = None, progress: bool = True,
+        arch: str = DEFAULT_ARCH) -> PipelineResult:
     import torch
 
     import taichi_garment as tg
@@ -140,7 +143,7 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     cfg = CollectConfig(scene=scene, out=str(data), piles=sizes.piles,
                         retrievals_per_pile=sizes.retrievals_per_pile, workers=workers,
                         seed=seed, garments=sizes.garments, resolution=sizes.resolution,
-                        num_points=sizes.num_points, progress=progress)
+                        num_points=sizes.num_points, arch=arch, progress=progress)
     stats = collect(cfg)
     say("      " + stats.summary())
 
@@ -158,13 +161,13 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     labels = ShardDataset(data / "retrieval", "retrieval", split="all").arrays["label"]
 
     say("[3/3] predicting the affordance map of a fresh pile")
-    tg.ensure_init("cpu")
-    s, obs = _fresh_pile(scene, sizes, seed)
+    tg.ensure_init(arch)
+    s, obs = _fresh_pile(scene, sizes, seed, arch)
     model = result.model.eval()
     with torch.inference_mode():
         scores = model(torch.from_numpy(np.asarray(obs.points, np.float32))[None])[0].numpy()
     heatmap, npz = out / "heatmap.png", out / "heatmap.npz"
-    p_high = float((scores > 0.9).mean())
+    p_high = float((scores > PAPER_HIGH_THRESHOLD).mean())
     cam = get_scene(scene).camera
     # As the scene camera sees it: matplotlib's azimuth is where the eye is, opposite to
     # the camera's viewing yaw.
@@ -180,24 +183,37 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from scenes.cli import (
+        CommandParser,
+        add_arch_argument,
+        add_out_argument,
+        add_scene_argument,
+        add_seed_argument,
+        parse_command_line,
+    )
+    from taichi_garment.validation import int_range
+
     from .checkpoint import CheckpointError
     from .train import TrainError
 
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="python -m affordance.pipeline",
         description="Collect random retrievals, train the retrieval affordance, and draw its "
                     "map over a fresh pile (--small: minutes on a CPU).")
-    p.add_argument("--scene", required=True, help="scene name (washer, sofa, basket)")
+    add_scene_argument(p)
     p.add_argument("--small", action="store_true",
                    help="tiny run: 4 piles x 10 retrievals, 2 garments, tiny network, 5 epochs")
-    p.add_argument("--out", help="output directory (default runs/pipeline-<scene>)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0,
+    add_out_argument(p, help="output folder (default runs/pipeline-<scene>)")
+    add_seed_argument(p, help="run seed >= 0 (default %(default)s)")
+    p.add_argument("--workers", type=int_range(0), default=0,
                    help="collection workers (default 0: every core)")
-    p.add_argument("--piles", type=int, help="override the number of piles")
-    p.add_argument("--epochs", type=int, help="override the training epochs")
+    p.add_argument("--piles", type=int_range(2), help="override the number of piles")
+    p.add_argument("--epochs", type=int_range(1), help="override the training epochs")
+    add_arch_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    a = p.parse_args(argv)
+    a, status = parse_command_line(p, argv)
+    if a is None:
+        return status
     out = pathlib.Path(a.out or f"runs/pipeline-{a.scene}")
     try:
         from scenes.config import get_scene
@@ -207,10 +223,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sizes = dataclasses.replace(sizes, **{k: v for k, v in
                                               (("piles", a.piles), ("epochs", a.epochs))
                                               if v is not None})
-        if a.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {a.workers}")
         r = run(a.scene, out, sizes, seed=a.seed, workers=a.workers or None,
-                progress=not a.no_progress)
+                progress=not a.no_progress, arch=a.arch)
     except (CollectError, DataError, CheckpointError, TrainError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -55,6 +55,8 @@ from taichi_garment.atomic import atomic_write
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .data import DataError, PlaceSource, ShardDataset, Split, cloud_batches, place_sources
 from .modules import (
+    PAPER_CALIBRATION_PRECISION,
+    PAPER_HIGH_THRESHOLD,
     AffordanceModel,
     HighThreshold,
     MarginRule,
@@ -132,7 +134,8 @@ class TrainConfig:
     margin: MarginRule = MarginRule()
     paper_threshold: bool = False  # margin labels at the paper's 0.9, not the calibrated one
     random_place_pick: bool = False  # allow pick labels from random-place data
-    calibration_precision: float = 0.9  # the retrieval precision that defines "high"
+    # the retrieval precision that defines "high"
+    calibration_precision: float = PAPER_CALIBRATION_PRECISION
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -544,53 +547,87 @@ def train_arrays(cfg: TrainConfig, train_data: ArrayData, val_data: ArrayData | 
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from scenes.cli import (
+        CommandParser,
+        add_garments_argument,
+        add_out_argument,
+        add_resolution_argument,
+        add_scene_argument,
+        add_seed_argument,
+        field_default,
+    )
+    from taichi_garment.validation import float_range, int_range, positive_float
+
+    from .online import OnlineConfig
+
+    def default(name: str, cls: type = TrainConfig):
+        return field_default(cls, name)
+
+    p = CommandParser(
         prog="python -m affordance.train",
         description="Train a GarmentPile affordance module (BCE on executed outcomes).")
     p.add_argument("--module", required=True, choices=[k.value for k in ModuleKind])
     p.add_argument("--data", required=True, help="dataset directory (see affordance.data)")
-    p.add_argument("--scene", help="train on this scene only")
-    p.add_argument("--epochs", type=int, help="total epochs (default 120 retrieval, 80 pick/place)")
-    p.add_argument("--batch-size", type=int, help="default 128 (place 64)")
-    p.add_argument("--out", default="runs/affordance", help="output dir (default %(default)s)")
+    add_scene_argument(p, required=False, help="train on this scene only (default: all)")
+    p.add_argument("--epochs", type=int_range(1),
+                   help="total epochs (default 120 retrieval, 80 pick/place)")
+    p.add_argument("--batch-size", type=int_range(1), help="default 128 (place 64)")
+    add_out_argument(p, default=default("out"), help="output folder")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", choices=[d.value for d in Device])
-    p.add_argument("--lr", type=float, default=8e-4)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--val-fraction", type=float, default=0.1,
+    add_seed_argument(p, default=default("seed"),
+                      help="seed of the initial weights, batches and the pile split "
+                           "(default %(default)s)")
+    p.add_argument("--device", default=default("device").value,
+                   choices=[d.value for d in Device])
+    p.add_argument("--lr", type=positive_float(""), default=default("lr"),
+                   help="Adam learning rate (default %(default)s)")
+    p.add_argument("--weight-decay", type=float_range(0.0, 1.0, ""),
+                   default=default("weight_decay"), help="default %(default)s")
+    p.add_argument("--val-fraction", type=float_range(0.0, 0.99, ""),
+                   default=default("val_fraction"),
                    help="fraction of piles held out (default %(default)s)")
-    p.add_argument("--model-size", default="paper", choices=[m.value for m in ModelSize])
+    p.add_argument("--model-size", default=default("model_size").value,
+                   choices=[m.value for m in ModelSize])
     p.add_argument("--init-from", help="start from this checkpoint's weights")
     p.add_argument("--retrieval-checkpoint",
                    help="label pick/place data by the margin rule with this retrieval model")
     p.add_argument("--paper-threshold", action="store_true",
-                   help="margin labels at the paper's fixed P_high threshold 0.9 instead of "
-                        "the retrieval checkpoint's calibrated one")
+                   help=f"margin labels at the paper's fixed P_high threshold "
+                        f"{PAPER_HIGH_THRESHOLD} instead of the retrieval checkpoint's "
+                        "calibrated one")
     p.add_argument("--random-place-pick", action="store_true",
                    help="allow training the pick module on random-place data (not the "
                         "paper's pick label)")
-    p.add_argument("--threads", type=int, default=0,
+    p.add_argument("--threads", type=int_range(0), default=0,
                    help="torch CPU threads (0: torch's default; 1 is faster on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("online stage (retrieval; needs --scene and --init-from)")
     g.add_argument("--online", action="store_true",
                    help="run the policy in the simulator and train on failures + offline data")
-    g.add_argument("--online-rounds", type=int, default=5)
-    g.add_argument("--online-episodes", type=int, default=4, help="episodes per round")
-    g.add_argument("--online-steps", type=int, default=50, help="optimiser steps per round")
-    g.add_argument("--garments", type=int, default=None, help="garments per online pile")
-    g.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
+    g.add_argument("--online-rounds", type=int_range(1),
+                   default=default("rounds", OnlineConfig))
+    g.add_argument("--online-episodes", type=int_range(1),
+                   default=default("episodes_per_round", OnlineConfig),
+                   help="episodes per round (default %(default)s)")
+    g.add_argument("--online-steps", type=int_range(1),
+                   default=default("steps_per_round", OnlineConfig),
+                   help="optimiser steps per round (default %(default)s)")
+    add_garments_argument(g)
+    add_resolution_argument(g)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
+    from scenes.cli import parse_command_line
+
+    a, status = parse_command_line(_parser(), argv)
+    if a is None:
+        return status
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     try:
         cfg = TrainConfig(
-            module=a.module, data=a.data, out=a.out, scene=a.scene, epochs=a.epochs,
+            module=a.module, data=a.data, out=str(a.out), scene=a.scene, epochs=a.epochs,
             batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay,
             val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
             model_size=a.model_size, init_from=a.init_from,

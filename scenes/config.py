@@ -16,11 +16,33 @@ import numpy as np
 
 from taichi_garment.garments import GarmentCategory
 from taichi_garment.solver import SolverConfig
+from taichi_garment.validation import require as _require
+
+# ---------------------------------------------------------------------------------------
+# Limits and sizes every scene, environment and command line shares (one home each).
+
+GARMENT_COUNT_RANGE = (1, 9)
+"""Garments a pile may hold: the limit of ``SceneConfig.num_garments`` and of every
+``--garments`` flag."""
+RESOLUTION_RANGE_M = (0.005, 0.2)
+"""Garment edge lengths (m) a scene accepts: finer takes hours, coarser is not cloth."""
+OBSERVATION_POINTS = 4096
+"""Points of an observed cloud (the paper's N): the default ``--num-points``."""
+MIN_OBSERVATION_POINTS = 16
+"""The smallest observation a network can take (PointNet++ samples from it)."""
 
 
-def _require(cond: bool, message: str) -> None:
-    if not cond:
-        raise ValueError(message)
+def _default_arch() -> str:
+    import inspect
+
+    from taichi_garment.runtime import Arch, init
+
+    return Arch(inspect.signature(init).parameters["arch"].default).value
+
+
+DEFAULT_ARCH = _default_arch()
+"""Taichi backend of a command or config that names none: ``taichi_garment.init``'s own
+(``auto``: a GPU if found, else the CPU)."""
 
 
 def _vec(value, name: str, n: int = 3) -> tuple[float, ...]:
@@ -320,7 +342,9 @@ class SceneConfig:
 
     def __post_init__(self):
         lo, hi = self.num_garments
-        _require(1 <= lo <= hi <= 9, "num_garments must satisfy 1 <= min <= max <= 9")
+        g_lo, g_hi = GARMENT_COUNT_RANGE
+        _require(g_lo <= lo <= hi <= g_hi,
+                 f"num_garments must satisfy {g_lo} <= min <= max <= {g_hi}")
         _require(len(self.categories) >= 1, "at least one garment category")
         _require(self.resolution_scale > 0, "resolution_scale must be > 0")
         _require(0.2 <= self.garment_scale <= 2.0, "garment_scale must be in [0.2, 2]")

@@ -270,7 +270,9 @@ def test_pile_seeds_are_disjoint_from_training_and_each_other():
     with pytest.raises(EvalError):
         eval_pile_seed(1000, 0)
     cfg = EvalConfig(scenes=("all",), policies=("random",), held_out_category="Scarf")
-    assert cfg.scenes == ("washer", "sofa", "basket")
+    from scenes.config import scene_names
+
+    assert cfg.scenes == scene_names() == ("basket", "sofa", "washer")  # the registry's
     assert cfg.env_categories == ("scarf",) and cfg.split is Split.HELD_OUT_CATEGORY
     with pytest.raises(EvalError, match="valid"):
         EvalConfig(policies=("nope",))
@@ -295,8 +297,10 @@ def test_missing_checkpoints_one_line(tmp_path, capsys):
         (tmp_path / "sofa" / "offline" / f"{name}.pt").write_bytes(b"")
     found = find_checkpoints(tmp_path, ("sofa",), ("full", "no-place"), Stage.OFFLINE)
     assert {stage for _, stage, _ in found} == {Stage.OFFLINE} and len(found) == 3
-    with pytest.raises(SystemExit):  # argparse: one usage line, exit 2
-        main(["--scene", "sofa", "--policy", "full", "--stage", "later"])
+    capsys.readouterr()
+    assert main(["--scene", "sofa", "--policy", "full", "--stage", "later"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--stage: invalid choice: 'later'" in err
 
 
 def test_summary_counts_retrievals():
