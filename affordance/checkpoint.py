@@ -93,12 +93,12 @@ def save_checkpoint(
     path: os.PathLike | str,
     model: AffordanceModel,
     config: ScoreConfig,
+    *,
     step: int,
     epoch: int,
     optimizer_state: Mapping | None = None,
     data_summary: Mapping | None = None,
     metrics: Mapping | None = None,
-    *,
     extra: Mapping | None = None,
     calibration: HighThreshold | None = None,
 ) -> pathlib.Path:

@@ -82,7 +82,7 @@ __all__ = [
     "UNLABELLED",
     "DataError",
     "SampleKind",
-    "Split",
+    "DataSplit",
     "RetrievalSample",
     "AdaptationSample",
     "ShardWriter",
@@ -123,7 +123,7 @@ class PlaceSource(enum.Enum):
     PLACE_MODULE = "place_module"  # the place module's argmax for the pick (second pass)
 
 
-class Split(enum.Enum):
+class DataSplit(enum.Enum):
     TRAIN = "train"
     VAL = "val"
     ALL = "all"
@@ -644,7 +644,7 @@ class ShardDataset(Dataset):
         self,
         root: os.PathLike | str,
         kind: ModuleKind | str,
-        split: Split | str = Split.TRAIN,
+        split: DataSplit | str = DataSplit.TRAIN,
         val_fraction: float = 0.1,
         seed: int = 0,
         *,
@@ -653,7 +653,7 @@ class ShardDataset(Dataset):
     ) -> None:
         self.root = pathlib.Path(root)
         self.kind = ModuleKind.parse(kind)
-        self.split = Split(split)
+        self.split = DataSplit(split)
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
         self.sample_kind = SampleKind.for_module(self.kind)
@@ -666,9 +666,9 @@ class ShardDataset(Dataset):
             if not keep.any():
                 found = sorted(set(arrays["scene"].tolist()))
                 raise DataError(f"{self.root}: no samples of scene {scene!r}; scenes: {found}")
-        if self.split is not Split.ALL:
+        if self.split is not DataSplit.ALL:
             val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction, seed)
-            sub = val if self.split is Split.VAL else ~val
+            sub = val if self.split is DataSplit.VAL else ~val
             idx = np.flatnonzero(keep)[sub]
         else:
             idx = np.flatnonzero(keep)

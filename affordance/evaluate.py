@@ -93,7 +93,7 @@ from .policy import (
 __all__ = [
     "EVAL_SEED_BASE",
     "SEEDS_PER_RUN",
-    "Split",
+    "EvalSplit",
     "EvalConfig",
     "EvalError",
     "eval_pile_seed",
@@ -120,24 +120,24 @@ class EvalError(RuntimeError):
     """An evaluation that cannot run (bad arguments, missing checkpoints)."""
 
 
-class Split(enum.Enum):
+class EvalSplit(enum.Enum):
     HELD_OUT = "held_out"  # new piles (and, procedurally, new shapes) of the seen categories
     NOVEL_SHAPES = "novel_shapes"  # a second disjoint block of held-out piles
     HELD_OUT_CATEGORY = "held_out_category"  # piles of the unseen category only
 
     @property
     def seed_base(self) -> int:
-        return 2 * EVAL_SEED_BASE if self is Split.NOVEL_SHAPES else EVAL_SEED_BASE
+        return 2 * EVAL_SEED_BASE if self is EvalSplit.NOVEL_SHAPES else EVAL_SEED_BASE
 
 
-def eval_pile_seed(seed: int, episode: int, split: Split = Split.HELD_OUT) -> int:
+def eval_pile_seed(seed: int, episode: int, split: EvalSplit = EvalSplit.HELD_OUT) -> int:
     """Pile seed of ``episode`` in a run seeded ``seed``: ``base + seed*1000 + episode``,
     with ``base`` 10**6 (2*10**6 for novel shapes): clear of the hashed training seeds."""
     if not 0 <= seed < EVAL_SEED_BASE // SEEDS_PER_RUN:
         raise EvalError(f"seed must be in [0, {EVAL_SEED_BASE // SEEDS_PER_RUN}), got {seed}")
     if not 0 <= episode < SEEDS_PER_RUN:
         raise EvalError(f"episode must be in [0, {SEEDS_PER_RUN}), got {episode}")
-    return Split(split).seed_base + seed * SEEDS_PER_RUN + episode
+    return EvalSplit(split).seed_base + seed * SEEDS_PER_RUN + episode
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -251,10 +251,10 @@ class EvalConfig:
                 raise EvalError("--held-out-category and --novel-shapes exclude each other")
 
     @property
-    def split(self) -> Split:
+    def split(self) -> EvalSplit:
         if self.held_out_category is not None:
-            return Split.HELD_OUT_CATEGORY
-        return Split.NOVEL_SHAPES if self.novel_shapes else Split.HELD_OUT
+            return EvalSplit.HELD_OUT_CATEGORY
+        return EvalSplit.NOVEL_SHAPES if self.novel_shapes else EvalSplit.HELD_OUT
 
     @property
     def env_categories(self) -> tuple[str, ...] | None:
@@ -660,7 +660,7 @@ def _markdown(report: EvalReport) -> str:
     head = [
         "# Retrieval evaluation",
         "",
-        f"Split `{c.split.value}`, {c.episodes} episode(s) per scene, seed {c.seed}; "
+        f"EvalSplit `{c.split.value}`, {c.episodes} episode(s) per scene, seed {c.seed}; "
         f"pile seeds {c.pile_seeds()[0]}..{c.pile_seeds()[-1]} (training piles use 63-bit "
         "hashed seeds). Every policy ran on the same piles.",
         "Success rate = successful retrievals / attempts (retrievals and failed "

@@ -40,7 +40,7 @@ from .pointnet2 import PointNet2, PointNet2Config, SharedMLP, index_points, squa
 __all__ = [
     "ModuleKind",
     "ScoreConfig",
-    "RetrievalConfig",
+    "RetrievalNetConfig",
     "PickConfig",
     "PlaceConfig",
     "AffordanceModel",
@@ -128,7 +128,7 @@ class ScoreConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class RetrievalConfig(ScoreConfig):
+class RetrievalNetConfig(ScoreConfig):
     kind: ClassVar[ModuleKind] = ModuleKind.RETRIEVAL
 
 
@@ -377,7 +377,7 @@ class PlaceAffordance(AffordanceModel):
 
 
 _REGISTRY: dict[ModuleKind, tuple[type[AffordanceModel], type[ScoreConfig]]] = {
-    ModuleKind.RETRIEVAL: (RetrievalAffordance, RetrievalConfig),
+    ModuleKind.RETRIEVAL: (RetrievalAffordance, RetrievalNetConfig),
     ModuleKind.PICK: (PickAffordance, PickConfig),
     ModuleKind.PLACE: (PlaceAffordance, PlaceConfig),
 }

@@ -478,7 +478,7 @@ class PolicySpec:
         return bool(self.modules)
 
 
-_R, _PK, _PL = ModuleKind.RETRIEVAL, ModuleKind.PICK, ModuleKind.PLACE
+_RETRIEVAL, _PICK, _PLACE = ModuleKind.RETRIEVAL, ModuleKind.PICK, ModuleKind.PLACE
 
 
 def _affordance(**kw):
@@ -491,22 +491,25 @@ def _affordance(**kw):
 def _specs() -> dict[str, PolicySpec]:
     specs = [
         PolicySpec("full", "affordance policy, P_high rule, up to 3 adaptation rounds",
-                   (_R, _PK, _PL), build=_affordance(max_rounds=3)),
-        PolicySpec("no-adaptation", "retrieve at the argmax of A_retrieve at once", (_R,),
+                   (_RETRIEVAL, _PICK, _PLACE), build=_affordance(max_rounds=3)),
+        PolicySpec("no-adaptation", "retrieve at the argmax of A_retrieve at once", (_RETRIEVAL,),
                    build=_affordance(max_rounds=0)),
         PolicySpec("no-pick", "adaptation with a random pick and the learned place",
-                   (_R, _PL), random=True, build=_affordance(pick_source=PointSource.RANDOM)),
+                   (_RETRIEVAL, _PLACE), random=True,
+                   build=_affordance(pick_source=PointSource.RANDOM)),
         PolicySpec("no-place", "adaptation with the learned pick and a random place",
-                   (_R, _PK), random=True, build=_affordance(place_source=PointSource.RANDOM)),
+                   (_RETRIEVAL, _PICK), random=True,
+                   build=_affordance(place_source=PointSource.RANDOM)),
         PolicySpec("random-adaptation", "3 random pick-and-place rounds before each retrieval",
-                   (_R,), random=True,
+                   (_RETRIEVAL,), random=True,
                    build=_affordance(trigger=AdaptationTrigger.ALWAYS,
                                      pick_source=PointSource.RANDOM,
                                      place_source=PointSource.RANDOM)),
-        PolicySpec("offline", "the full policy on offline-only modules", (_R, _PK, _PL),
+        PolicySpec("offline", "the full policy on offline-only modules",
+                   (_RETRIEVAL, _PICK, _PLACE),
                    Stage.OFFLINE, build=_affordance(max_rounds=3)),
         PolicySpec("where2act", "Where2Act-style: offline retrieval affordance, no adaptation",
-                   (_R,), Stage.OFFLINE, build=_affordance(max_rounds=0)),
+                   (_RETRIEVAL,), Stage.OFFLINE, build=_affordance(max_rounds=0)),
         PolicySpec("random", "retrieve at a random cloud point", random=True,
                    build=lambda *, rng, name, **_: RandomPolicy(rng, name=name)),
         PolicySpec("heuristic", "highest point (sofa, basket) / nearest the door (washer)",
@@ -517,7 +520,7 @@ def _specs() -> dict[str, PolicySpec]:
     ]
     for k in range(4):
         specs.append(PolicySpec(f"rounds-{k}", f"the full policy with at most {k} rounds",
-                                (_R, _PK, _PL) if k else (_R,),
+                                (_RETRIEVAL, _PICK, _PLACE) if k else (_RETRIEVAL,),
                                 build=_affordance(max_rounds=k)))
     return {s.name: s for s in specs}
 
@@ -580,20 +583,21 @@ def make_policy(
     ones. ``p_high_threshold`` (learned policies): None, the retrieval checkpoint's
     calibrated threshold; 0.9, the paper's."""
     spec = policy_spec(name)
-    given = {_R: retrieval, _PK: pick, _PL: place}
+    given = {_RETRIEVAL: retrieval, _PICK: pick, _PLACE: place}
     missing = [k.value for k in spec.modules if given[k] is None]
     if missing:
         raise PolicyError(f"policy {spec.name!r} needs {spec.stage.value} module(s): "
                           f"{', '.join(missing)}")
     models = {k: (_load(given[k], k, spec.name) if k in spec.modules else None)
-              for k in (_R, _PK, _PL)}
+              for k in (_RETRIEVAL, _PICK, _PLACE)}
     if spec.random:
         _rng(rng, spec.name)
     fixture = _fixture(scene)
     if spec.name == "heuristic" and fixture is None:
         raise PolicyError("policy 'heuristic' needs scene= (its rule depends on the fixture)")
     extra = {"p_high_threshold": p_high_threshold} if spec.learned else {}
-    return spec.build(retrieval=models[_R], pick=models[_PK], place=models[_PL], rng=rng,
+    return spec.build(retrieval=models[_RETRIEVAL], pick=models[_PICK], place=models[_PLACE],
+                      rng=rng,
                       fixture=fixture, name=spec.name, **extra)
 
 

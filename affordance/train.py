@@ -53,7 +53,7 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import DataError, PlaceSource, ShardDataset, Split, cloud_batches, place_sources
+from .data import DataError, DataSplit, PlaceSource, ShardDataset, cloud_batches, place_sources
 from .modules import (
     PAPER_CALIBRATION_PRECISION,
     PAPER_HIGH_THRESHOLD,
@@ -78,7 +78,7 @@ __all__ = [
     "train",
     "train_arrays",
     "fit",
-    "evaluate",
+    "validate",
     "binary_metrics",
     "auroc",
     "label_adaptation",
@@ -316,7 +316,7 @@ def held_out_scores(model: AffordanceModel, dataset: Dataset, batch_size: int,
     return np.concatenate(scores), np.concatenate(labels), loss_sum
 
 
-def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
+def validate(model: AffordanceModel, dataset: Dataset, batch_size: int,
              device: torch.device | str = "cpu") -> dict[str, float]:
     """Held-out loss and :func:`binary_metrics` (model left in eval mode)."""
     scores, labels, loss_sum = held_out_scores(model, dataset, batch_size,
@@ -516,8 +516,8 @@ def train(cfg: TrainConfig) -> TrainResult:
                 "--random-place-pick to label picks by a random place's gain")
     kw = dict(kind=cfg.module, val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene,
               require_labels=cfg.retrieval_checkpoint is None)
-    train_set = ShardDataset(cfg.data, split=Split.TRAIN, **kw)
-    val_set = ShardDataset(cfg.data, split=Split.VAL, **kw) if cfg.val_fraction > 0 else None
+    train_set = ShardDataset(cfg.data, split=DataSplit.TRAIN, **kw)
+    val_set = ShardDataset(cfg.data, split=DataSplit.VAL, **kw) if cfg.val_fraction > 0 else None
     if cfg.retrieval_checkpoint:
         if cfg.module is ModuleKind.RETRIEVAL:
             raise TrainError("--retrieval-checkpoint labels pick/place data, not retrieval data")
@@ -654,9 +654,9 @@ def _main_online(a, cfg: TrainConfig) -> int:
     online = OnlineConfig(scene=a.scene, rounds=a.online_rounds,
                           episodes_per_round=a.online_episodes, steps_per_round=a.online_steps,
                           garments=a.garments, resolution=a.resolution, seed=a.seed)
-    offline = ShardDataset(cfg.data, kind=cfg.module, split=Split.TRAIN,
+    offline = ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.TRAIN,
                            val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
-    held_out = (ShardDataset(cfg.data, kind=cfg.module, split=Split.VAL,
+    held_out = (ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.VAL,
                              val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
                 if cfg.val_fraction > 0 else None)
     result = online_train(cfg.init_from, offline, online, cfg.out, lr=cfg.lr,

@@ -26,7 +26,7 @@ from affordance.modules import (
     PlaceAffordance,
     PlaceConfig,
     RetrievalAffordance,
-    RetrievalConfig,
+    RetrievalNetConfig,
     build_model,
     calibrate_high_threshold,
     config_class,
@@ -194,7 +194,7 @@ def _highest_points_set(rng, clouds=24, per_cloud=6, n=96):
 
 def test_retrieval_overfits_highest_points(rng):
     torch.manual_seed(0)
-    cfg = RetrievalConfig(encoder=P.PointNet2Config.tiny(), hidden=32, dropout=0.0)
+    cfg = RetrievalNetConfig(encoder=P.PointNet2Config.tiny(), hidden=32, dropout=0.0)
     model = RetrievalAffordance(cfg)
     pts, idx, lab = (torch.from_numpy(a) for a in _highest_points_set(rng))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -254,7 +254,7 @@ def test_margin_rule():
 
 def test_checkpoint_roundtrip_and_errors(tmp_path, rng):
     torch.manual_seed(0)
-    cfg = RetrievalConfig.tiny()
+    cfg = RetrievalNetConfig.tiny()
     model = RetrievalAffordance(cfg)
     model.train()
     model(torch.rand(4, 80, 3))  # move the BN running stats off their defaults
@@ -274,7 +274,7 @@ def test_checkpoint_roundtrip_and_errors(tmp_path, rng):
         assert "\n" not in str(e.value) and str(p) in str(e.value)
 
     fails(path, "expected pick", kind="pick")
-    fails(path, "config mismatch", config=RetrievalConfig.tiny().__class__(
+    fails(path, "config mismatch", config=RetrievalNetConfig.tiny().__class__(
         encoder=P.PointNet2Config.tiny(), hidden=16))
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
@@ -395,7 +395,7 @@ def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
     for b in batches:  # no cloud split across batches
         for c in np.unique(ids[b]):
             assert set(np.flatnonzero(ids == c)) <= set(b)
-    model = build_model("retrieval", RetrievalConfig.tiny()).eval()
+    model = build_model("retrieval", RetrievalNetConfig.tiny()).eval()
     batch = torch.utils.data.default_collate([ds[i] for i in batches[0]])
     with torch.no_grad():
         grouped, label = T._batch_logits(model, batch, torch.device("cpu"))
@@ -467,8 +467,9 @@ def test_train_cli_epoch_resume_and_errors(tmp_path, rng, capsys):
 
 def test_train_pick_place_with_margin_labels(tmp_path, rng):
     torch.manual_seed(0)
-    ret_cfg = RetrievalConfig.tiny()
-    ret = save_checkpoint(tmp_path / "ret.pt", RetrievalAffordance(ret_cfg).eval(), ret_cfg, 0, 0)
+    ret_cfg = RetrievalNetConfig.tiny()
+    ret = save_checkpoint(tmp_path / "ret.pt", RetrievalAffordance(ret_cfg).eval(), ret_cfg,
+                          step=0, epoch=0)
     root = tmp_path / "adapt"  # first pass: random places
     with D.ShardWriter(root, "adaptation", shard_size=8) as w:
         for pile in range(6):
@@ -562,5 +563,5 @@ def test_failed_adaptation_is_labelled_zero(tmp_path, rng):
             s = _adaptation_sample(rng, pile)
             w.add(dataclasses.replace(s, reason=reason))
     ds = D.ShardDataset(root, "place", split="all", require_labels=False)
-    T.label_adaptation(ds, Confident(RetrievalConfig.tiny()), MarginRule())
+    T.label_adaptation(ds, Confident(RetrievalNetConfig.tiny()), MarginRule())
     assert ds.arrays["label"].tolist() == [1, 0, 1, 0]

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from affordance.checkpoint import load_checkpoint, save_checkpoint
-from affordance.modules import ModuleKind, RetrievalConfig, build_model
+from affordance.modules import ModuleKind, RetrievalNetConfig, build_model
 from affordance.online import HardBuffer, OnlineConfig, online_train
 
 
@@ -29,7 +29,7 @@ def test_online_round_trains_on_its_failures(ti_cpu, tmp_path):
     from scenes.env import GarmentPileEnv
 
     torch.manual_seed(0)
-    cfg = RetrievalConfig.tiny()
+    cfg = RetrievalNetConfig.tiny()
     model = build_model(ModuleKind.RETRIEVAL, cfg)
     start = tmp_path / "offline.pt"
     save_checkpoint(start, model, cfg, step=7, epoch=1)

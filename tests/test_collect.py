@@ -258,7 +258,7 @@ def test_pick_pass_places_at_the_place_modules_argmax(ti_cpu, tmp_path):
 
     torch.manual_seed(0)
     model = build_model(ModuleKind.PLACE, config_class(ModuleKind.PLACE).tiny())
-    path = save_checkpoint(tmp_path / "place.pt", model, model.config, 0, 0)
+    path = save_checkpoint(tmp_path / "place.pt", model, model.config, step=0, epoch=0)
     res = C.collect_pile(C.PileJob(**SOFA_JOB, retrievals=0, pick_places=2,
                                    place_checkpoint=str(path)))
     assert len(res.adaptation) == 2

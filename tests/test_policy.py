@@ -17,7 +17,7 @@ from affordance.evaluate import (
     EVAL_SEED_BASE,
     EvalConfig,
     EvalError,
-    Split,
+    EvalSplit,
     eval_pile_seed,
     evaluate,
     find_checkpoints,
@@ -264,7 +264,7 @@ def test_p_high_uses_the_calibrated_threshold_unless_the_papers_is_asked_for():
 
 def test_pile_seeds_are_disjoint_from_training_and_each_other():
     held = {eval_pile_seed(s, i) for s in (0, 7) for i in range(1000)}
-    novel = {eval_pile_seed(s, i, Split.NOVEL_SHAPES) for s in (0, 7) for i in range(1000)}
+    novel = {eval_pile_seed(s, i, EvalSplit.NOVEL_SHAPES) for s in (0, 7) for i in range(1000)}
     assert min(held) >= EVAL_SEED_BASE and not held & novel
     assert max(novel) < 3 * EVAL_SEED_BASE
     with pytest.raises(EvalError):
@@ -273,7 +273,7 @@ def test_pile_seeds_are_disjoint_from_training_and_each_other():
     from scenes.config import scene_names
 
     assert cfg.scenes == scene_names() == ("basket", "sofa", "washer")  # the registry's
-    assert cfg.env_categories == ("scarf",) and cfg.split is Split.HELD_OUT_CATEGORY
+    assert cfg.env_categories == ("scarf",) and cfg.split is EvalSplit.HELD_OUT_CATEGORY
     with pytest.raises(EvalError, match="valid"):
         EvalConfig(policies=("nope",))
 
@@ -433,7 +433,7 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
         for k in kinds:
             m = models[k]
             save_checkpoint(tmp_path / "ck" / "sofa" / stage / k.value / "best.pt", m,
-                            m.config, 0, 0)
+                            m.config, step=0, epoch=0)
     args = ["--scene", "sofa", "--policy", "no-pick", "where2act", "--episodes", "1",
             "--seed", "3", "--checkpoints", str(tmp_path / "ck"), "--garments", "2",
             "--resolution", "0.04", "--categories", *SMALL, "--num-points", "1024",
