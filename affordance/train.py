@@ -227,20 +227,16 @@ class _ArrayDataset(Dataset):
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve: the probability that a random positive outscores a random
-    negative (ties count half), from average ranks. NaN when a class is missing."""
+    negative (ties count half), the Mann-Whitney U from average ranks
+    (``scipy.stats.rankdata``). NaN when a class is missing."""
+    from scipy.stats import rankdata
+
     s = np.asarray(scores, dtype=np.float64).ravel()
     y = np.asarray(labels).ravel().astype(bool)
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s), dtype=np.float64)
-    sorted_s = s[order]
-    # Tied scores share the average of the ranks they span.
-    starts = np.flatnonzero(np.r_[True, sorted_s[1:] != sorted_s[:-1]])
-    ends = np.r_[starts[1:], len(s)]
-    avg = (starts + ends + 1) / 2.0  # 1-based ranks starts+1 .. ends
-    ranks[order] = np.repeat(avg, ends - starts)
+    ranks = rankdata(s, method="average")
     return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
