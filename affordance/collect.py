@@ -94,6 +94,7 @@ __all__ = [
     "action_rng",
     "sample_retrieval_indices",
     "sample_pick_place_indices",
+    "check_collect_out",
     "collect_pile",
     "plan",
     "collect",
@@ -586,15 +587,36 @@ class CollectStats:
                 f"({self.attempts_per_s:.2f} attempts/s)")
 
 
+def check_collect_out(cfg: CollectConfig) -> pathlib.Path:
+    """The output folder, refused (one :class:`CollectError` line) when it is a file, cannot
+    be written, or holds files that are not an earlier collection's (a resumed run adds to
+    one; it must not mix into other files)."""
+    from taichi_garment.validation import CliError, check_output_dir
+
+    out = pathlib.Path(cfg.out)
+    try:
+        check_output_dir(out, marker=SKIPPED)
+    except CliError as e:
+        ours = out.is_dir() and any((out / name / MANIFEST).is_file()
+                                    for name in ("retrieval", "adaptation", "pick"))
+        if not ours:
+            raise CollectError(str(e)) from None
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise CollectError(f"--out {out}: no permission to write there")
+    return out
+
+
 class _Sink:
     """The only writer: one ShardWriter per sample kind plus the skipped-piles record."""
 
     def __init__(self, cfg: CollectConfig) -> None:
         self.cfg = cfg
-        self.root = pathlib.Path(cfg.out)
-        if self.root.exists() and not self.root.is_dir():
-            raise CollectError(f"{self.root}: exists and is not a directory")
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = check_collect_out(cfg)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CollectError(f"--out {self.root}: cannot write there ({e.strerror or e})"
+                               ) from None
         settings = cfg.sample_settings()
         self.writers: dict[SampleKind, ShardWriter] = {}
         for kind in cfg.kinds:
@@ -827,6 +849,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return status
     try:
         cfg = config_from_args(a)
+        check_collect_out(cfg)  # before any pile is built
         stats = collect(cfg)
     except (CollectError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)

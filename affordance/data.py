@@ -65,6 +65,7 @@ import os
 import pathlib
 import re
 import sys
+import zipfile
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -279,8 +280,7 @@ def _now() -> str:
 def read_manifest(root: os.PathLike | str) -> dict:
     """The manifest of one dataset directory, validated; :class:`DataError` otherwise."""
     root = pathlib.Path(root)
-    if not root.is_dir():
-        raise DataError(f"{root}: no such dataset directory")
+    _require_dataset_dir(root)
     path = root / MANIFEST
     if not path.is_file():
         raise DataError(f"{root}: no {MANIFEST} (not a dataset directory)")
@@ -307,9 +307,17 @@ def read_manifest(root: os.PathLike | str) -> dict:
     return m
 
 
-def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+def _require_dataset_dir(root: pathlib.Path) -> None:
+    """DataError unless ``root`` is a folder (a file and a missing path are told apart)."""
+    if root.is_file():
+        raise DataError(f"{root} is a file, not a dataset directory (give the folder that "
+                        f"holds {MANIFEST})")
     if not root.is_dir():
         raise DataError(f"{root}: no such dataset directory")
+
+
+def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    _require_dataset_dir(root)
     if (root / MANIFEST).is_file():
         return [root]
     subs = sorted(p for p in root.iterdir() if (p / MANIFEST).is_file())
@@ -486,6 +494,10 @@ def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]
 def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: shard listed in the manifest is missing")
+    if not zipfile.is_zipfile(path):
+        # np.load would try it as a pickle and advise allow_pickle=True: never do that.
+        raise DataError(f"{path}: not an npz shard (damaged or not written by this code); "
+                        "delete it and its manifest entry, or collect that pile again")
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in keys if k not in z.files]
@@ -495,6 +507,9 @@ def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[st
     except DataError:
         raise
     except Exception as e:  # zipfile / numpy raise many types for a damaged file
+        if "pickle" in str(e):  # numpy's text advises allow_pickle=True: unsafe, not ours
+            raise DataError(f"{path}: holds pickled objects, not a shard of this format"
+                            ) from None
         raise DataError(f"{path}: unreadable shard ({type(e).__name__}: {e})") from None
     bad = [k for k, v in out.items() if len(v) != expect]
     if bad:

@@ -41,15 +41,17 @@ failed retrieval: otherwise a policy could escape a hard pile by throwing a garm
 with a 95 % Wilson interval, garments retrieved per episode, piles cleared, adaptation
 rounds per retrieval, failure reasons (retrievals and adaptations), the ``P_high``
 threshold of each learned policy (calibrated, or the paper's 0.9 with
-``--paper-threshold``), and the policy's decision time per step. Outputs (written
-atomically) under ``--out``: ``results.json``, ``results.md`` and, with ``--figures``,
-``figures/*.png``. Everything in ``results.json`` except ``timing`` is
-deterministic for a fixed seed.
+``--paper-threshold``), and the policy's decision time per step. Outputs (written into
+a staging folder beside ``--out`` that replaces it once complete, so a failed run leaves
+nothing half-written; ``--out`` is checked before any simulation) under ``--out``:
+``results.json``, ``results.md`` and, with ``--figures``, ``figures/*.png``. Everything in
+``results.json`` except ``timing`` is deterministic for a fixed seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import pathlib
 import sys
 from collections.abc import Sequence
 
@@ -162,7 +164,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from scenes.cli import parse_command_line
+    from scenes.cli import CliError, parse_command_line, prepare_output
     from scenes.pile import PileError
 
     a, status = parse_command_line(_parser(), argv)
@@ -177,11 +179,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,
             arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold)
-        factory = checkpoint_factory(config)  # fail on missing checkpoints before simulating
-        progress = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-        report = evaluate(config, factory, progress)
-        paths = write_report(report, config.out)
-    except (EvalError, PolicyError, ValueError, PileError) as e:
+        # The output folder first (a file, unwritable, someone else's files: one line),
+        # then the checkpoints, all before any simulation; the report is written into a
+        # staging folder that replaces --out only once it is complete.
+        stage = prepare_output(pathlib.Path(config.out), marker="results.json")
+        with stage:
+            factory = checkpoint_factory(config)
+            progress = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+            report = evaluate(config, factory, progress)
+            staged = write_report(report, stage.path)
+            stage.commit()
+        paths = {k: stage.target / p.relative_to(stage.path) for k, p in staged.items()}
+    except (EvalError, PolicyError, ValueError, PileError, CliError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_table(report))

@@ -38,7 +38,8 @@ from .collect import CollectConfig, CollectError, collect, pile_seed
 from .data import DataError
 from .modules import PAPER_HIGH_THRESHOLD
 
-__all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "run", "save_heatmap", "main"]
+__all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "check_pipeline_out", "run",
+           "save_heatmap", "main"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +124,21 @@ def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int, arch: str = DEFAUL
         except PileError as e:
             last = e
     raise CollectError(f"no {scene} pile settled for the heat map: {last}")
+
+
+def check_pipeline_out(out: pathlib.Path) -> None:
+    """Refuse (one :class:`CollectError` line) an output folder that is a file, cannot be
+    written, or holds files that are not an earlier pipeline run's (``data/`` or
+    ``train/``): a rerun continues an earlier run, it must not mix into other files."""
+    from taichi_garment.validation import CliError, check_output_dir
+
+    try:
+        check_output_dir(out, marker="heatmap.npz")
+    except CliError as e:
+        if not (out.is_dir() and ((out / "data").is_dir() or (out / "train").is_dir())):
+            raise CollectError(str(e)) from None
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise CollectError(f"--out {out}: no permission to write there")
 
 
 def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int = 0,
@@ -219,6 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from scenes.config import get_scene
 
         get_scene(a.scene)  # fail before anything is written
+        check_pipeline_out(out)
         sizes = SMALL if a.small else PAPER
         sizes = dataclasses.replace(sizes, **{k: v for k, v in
                                               (("piles", a.piles), ("epochs", a.epochs))

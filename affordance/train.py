@@ -38,6 +38,7 @@ import dataclasses
 import enum
 import io
 import math
+import os
 import pathlib
 import sys
 import time
@@ -75,6 +76,7 @@ __all__ = [
     "TrainResult",
     "TrainError",
     "ArrayData",
+    "check_train_inputs",
     "train",
     "train_arrays",
     "fit",
@@ -499,6 +501,40 @@ def _threshold_value(calibration: HighThreshold | None) -> float:
     return calibration.threshold
 
 
+def check_train_inputs(cfg: TrainConfig, *, online: bool = False) -> None:
+    """Every path of ``cfg`` checked before any data is read or any step taken: the output
+    folder (not a file, writable, a fresh run does not overwrite ``last.pt``, ``--resume``
+    has one), the dataset folder and the checkpoints named. One :class:`TrainError` line."""
+    from taichi_garment.validation import CliError, check_output_dir
+
+    if cfg.data:
+        data = pathlib.Path(cfg.data)
+        if data.is_file():
+            raise DataError(f"--data {data} is a file, not a dataset directory (give the "
+                            "folder that holds manifest.json)")
+        if not data.is_dir():
+            raise DataError(f"--data {data}: no such dataset directory")
+    out = pathlib.Path(cfg.out)
+    try:
+        # A folder of files that are not a training run's (no last.pt) is not ours to fill.
+        check_output_dir(out, marker="online.pt" if online else "last.pt")
+    except CliError as e:
+        raise TrainError(str(e)) from None
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise TrainError(f"--out {out}: no permission to write there")
+    last = out / "last.pt"
+    if online:
+        pass  # the online stage writes online.pt, and replaces it
+    elif cfg.resume and not last.is_file():
+        raise TrainError(f"{last}: nothing to resume (no last.pt)")
+    if not cfg.resume and last.exists():
+        raise TrainError(f"{last} exists: pass --resume to continue, or pick another --out")
+    for flag, path in (("--init-from", cfg.init_from),
+                       ("--retrieval-checkpoint", cfg.retrieval_checkpoint)):
+        if path is not None and not pathlib.Path(path).is_file():
+            raise TrainError(f"{flag} {path}: no such checkpoint file")
+
+
 def train(cfg: TrainConfig) -> TrainResult:
     """Train on the dataset directory ``cfg.data`` (split by pile, see ShardDataset)."""
     if not cfg.data:
@@ -629,6 +665,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             model_size=a.model_size, init_from=a.init_from,
             retrieval_checkpoint=a.retrieval_checkpoint, paper_threshold=a.paper_threshold,
             random_place_pick=a.random_place_pick, progress=not a.no_progress)
+        check_train_inputs(cfg, online=a.online)  # before any data is read or any step taken
         if a.online:
             return _main_online(a, cfg)
         result = train(cfg)

@@ -118,7 +118,7 @@ def test_config_validation_and_cli_errors(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "valid scenes" in err[0]
     (tmp_path / "file").write_text("x")
     assert C.main(["--scene", "washer", "--out", str(tmp_path / "file"), "--piles", "1"]) == 2
-    assert "not a directory" in capsys.readouterr().err
+    assert "is an existing file; give a folder" in capsys.readouterr().err
 
 
 def test_ray_backend_without_ray_says_how_to_install(monkeypatch):
