@@ -89,6 +89,8 @@ __all__ = [
     "ShardWriter",
     "ShardDataset",
     "read_manifest",
+    "check_samples",
+    "LABEL_VALUES",
     "dataset_stats",
     "pile_in_val",
     "PlaceSource",
@@ -524,9 +526,51 @@ def _pad_cols(arrays: list[np.ndarray]) -> np.ndarray:
     )
 
 
+LABEL_VALUES = (0, 1, UNLABELLED)
+"""The labels the format allows: failure, success, not labelled yet."""
+_INDEX_KEYS = ("action_index", "pick_index", "place_index")
+
+
+def check_samples(arrays: Mapping[str, np.ndarray], where: str, *,
+                  labels: Sequence[int] = LABEL_VALUES) -> None:
+    """Refuse, with one :class:`DataError` line naming ``where``, samples that no module
+    may learn from: non-finite ``points`` / ``points_after``, a label outside ``labels``
+    (the format's 0, 1 and 255), or a supervised index outside the cloud. The one check of
+    ``train`` (every shard it loads, and in-memory :class:`~affordance.train.ArrayData`)
+    and ``dataset stats``, so both accept and refuse the same data."""
+    n_points = None
+    for key in ("points", "points_after"):
+        if key not in arrays:
+            continue
+        a = np.asarray(arrays[key])
+        n_points = a.shape[1] if a.ndim == 3 else n_points
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            raise DataError(f"{where}: {int(bad.sum())} sample(s) with non-finite {key} "
+                            f"(first: sample {int(np.flatnonzero(bad)[0])})")
+    if "label" in arrays:
+        lab = np.asarray(arrays["label"])
+        bad = ~np.isin(lab, labels)
+        if bad.any():
+            allowed = ", ".join(str(v) for v in labels[:-1]) + f" or {labels[-1]}"
+            found = sorted({float(v) if lab.dtype.kind == "f" else int(v) for v in lab[bad]})
+            raise DataError(f"{where}: labels must be {allowed}; found {found[:5]} in "
+                            f"{int(bad.sum())} sample(s)")
+    if n_points is not None:
+        for key in _INDEX_KEYS:
+            if key in arrays:
+                idx = np.asarray(arrays[key])
+                bad = (idx < 0) | (idx >= n_points)
+                if bad.any():
+                    raise DataError(f"{where}: {key} out of range [0, {n_points}) in "
+                                    f"{int(bad.sum())} sample(s)")
+
+
 def _load_dirs(
     dirs: Sequence[pathlib.Path], keys: Sequence[str], kind: SampleKind | None
 ) -> tuple[dict[str, np.ndarray], SampleKind, int]:
+    """The ``keys`` of every shard of ``dirs``; every shard is read whole and checked
+    (:func:`check_samples`), whatever ``keys`` asks for."""
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     kinds, npts = set(), set()
     for d in dirs:
@@ -537,7 +581,8 @@ def _load_dirs(
         kinds.add(k)
         npts.add(int(m["num_points"]))
         for sh in m["shards"]:
-            arr = _load_shard(d / sh["file"], keys, int(sh["num_samples"]))
+            arr = _load_shard(d / sh["file"], _FIELDS[k], int(sh["num_samples"]))
+            check_samples(arr, str(d / sh["file"]))
             for key in keys:
                 parts[key].append(arr[key])
     if len(kinds) > 1 or len(npts - {0}) > 1:

@@ -54,7 +54,15 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import DataError, DataSplit, PlaceSource, ShardDataset, cloud_batches, place_sources
+from .data import (
+    DataError,
+    DataSplit,
+    PlaceSource,
+    ShardDataset,
+    check_samples,
+    cloud_batches,
+    place_sources,
+)
 from .modules import (
     PAPER_CALIBRATION_PRECISION,
     PAPER_HIGH_THRESHOLD,
@@ -200,6 +208,9 @@ class ArrayData:
                                            else ()):
             if np.shape(getattr(self, name)) != (m,):
                 raise ValueError(f"{name} must be ({m},), got {np.shape(getattr(self, name))}")
+        check_samples({"points": self.points, "label": self.labels, "action_index": self.index,
+                       **({} if self.pick_index is None else {"pick_index": self.pick_index})},
+                      "training arrays", labels=(0, 1))
 
 
 class _ArrayDataset(Dataset):
@@ -446,6 +457,12 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         for batch in bar:
             logit, label = _batch_logits(model, batch, device)
             loss = F.binary_cross_entropy_with_logits(logit, label)
+            if not torch.isfinite(loss):
+                # Diverged (or bad inputs got through): stop before the weights are stepped
+                # and before this epoch writes any checkpoint.
+                raise TrainError(f"non-finite loss ({loss.item()}) at epoch {epoch}, step "
+                                 f"{step + 1}: stopped; no checkpoint of this epoch written "
+                                 "(try a lower --lr)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
