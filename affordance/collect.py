@@ -34,7 +34,14 @@ Output::
     DIR/adaptation/  the same for random pick-and-place samples (only with Q > 0)
     DIR/pick/        pick-and-places placed by the place module (the pick pass)
     DIR/skipped.json piles that gave no samples of a kind (pile never settled, every
-                     action diverged), so that a resumed run does not redo them
+                     action diverged, every try raised), so that a resumed run does not
+                     redo them, and the exceptions of failed tries ("failures")
+    DIR/collect.lock held (flock) while a run writes: a second run into DIR fails at once
+
+``--piles P`` counts accepted piles: a pile that gives no samples (rejected by the pile
+generator, nothing in view, or a task that raised on all of its :data:`PILE_TRIES` tries) is
+passed over and the next seed of the stream takes its place, so a run (or a rerun) ends
+with ``P`` piles on disk; the summary reports the piles replaced.
 
 Parallelism: the unit of work is one pile. Workers (``--workers`` spawn-context processes,
 or Ray tasks with ``--backend ray``) each hold one Taichi runtime and return the samples;
@@ -89,6 +96,7 @@ __all__ = [
     "CollectError",
     "CollectStats",
     "PileJob",
+    "PilePlan",
     "PileResult",
     "pile_seed",
     "action_rng",
@@ -96,12 +104,16 @@ __all__ = [
     "sample_pick_place_indices",
     "check_collect_out",
     "collect_pile",
+    "collect_pile_retried",
     "plan",
     "collect",
     "main",
 ]
 
 SKIPPED = "skipped.json"
+LOCK = "collect.lock"
+PILE_TRIES = 3  # tries of a pile whose task raises, before it is given up (and replaced)
+SEED_STREAM_FACTOR = 4  # at most piles * this + 16 seeds are tried to get --piles accepted
 SKIPPED_FORMAT = "taichi-garment-collect-skipped"
 RAY_HINT = 'the ray backend needs Ray: pip install "taichi-garment[ray]"'
 # ShardWriter's own size trigger is disabled (shards are cut per pile, see _Sink.write).
@@ -320,6 +332,7 @@ class PileResult:
     skipped: str = ""  # why the pile gave nothing ("" if it was built)
     wall_time: float = 0.0
     levels: dict[int, int] = dataclasses.field(default_factory=dict)  # garments -> retrievals
+    failures: list[str] = dataclasses.field(default_factory=list)  # exceptions of failed tries
 
     @property
     def attempts(self) -> int:
@@ -486,12 +499,37 @@ def collect_pile(job: PileJob) -> PileResult:
     return res
 
 
+def collect_pile_retried(job: PileJob) -> PileResult:
+    """:func:`collect_pile`, tried up to :data:`PILE_TRIES` times: an exception (a simulator
+    or worker fault, not a rejected pile) is recorded in the result's ``failures`` and the
+    pile tried again in a fresh environment; after the last try the pile is given up
+    (``skipped``), so one pile that always fails neither stops the run nor a rerun."""
+    failures = []
+    for _ in range(PILE_TRIES):
+        try:
+            res = collect_pile(job)
+            res.failures = failures
+            return res
+        except Exception as e:  # noqa: BLE001 - any fault of one pile is that pile's
+            failures.append(f"{type(e).__name__}: {e}")
+            _drop_env(job)  # its state is suspect: the next try builds a new one
+    res = PileResult(job, [], [], {}, {}, skipped=f"failed {PILE_TRIES} times: "
+                                                  f"{failures[-1]}")
+    res.failures = failures
+    return res
+
+
+def _drop_env(job: PileJob) -> None:
+    key = (job.scene, job.garments, job.resolution, job.categories, job.num_points)
+    _ENVS.pop(key, None)
+
+
 # --------------------------------------------------------------------------- backends
 
 
 def _run_in_process(jobs: Sequence[PileJob]) -> Iterator[PileResult]:
     for job in jobs:
-        yield collect_pile(job)
+        yield collect_pile_retried(job)
 
 
 def _run_pool(jobs: Sequence[PileJob], workers: int) -> Iterator[PileResult]:
@@ -501,7 +539,7 @@ def _run_pool(jobs: Sequence[PileJob], workers: int) -> Iterator[PileResult]:
     try:
         # chunksize 1: a worker holds one pile at a time, so an interruption loses at most
         # one pile per worker.
-        yield from pool.imap_unordered(collect_pile, jobs, chunksize=1)
+        yield from pool.imap_unordered(collect_pile_retried, jobs, chunksize=1)
         pool.close()
     finally:
         pool.terminate()
@@ -525,7 +563,9 @@ def _ray_init(address: str | None):
 def _run_ray(jobs: Sequence[PileJob], workers: int, address: str | None
              ) -> Iterator[PileResult]:
     ray = _ray_init(address)
-    task = ray.remote(num_cpus=1, max_retries=0)(collect_pile)
+    # Exceptions are retried inside the task (collect_pile_retried); max_retries covers a
+    # worker process that dies.
+    task = ray.remote(num_cpus=1, max_retries=PILE_TRIES - 1)(collect_pile_retried)
     todo, running = list(jobs), []
     try:
         while todo or running:
@@ -565,6 +605,22 @@ class CollectStats:
     levels: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     wall_time: float = 0.0
     stopped_early: bool = False
+    # seeds of the stream passed over so far (no samples: replaced by later seeds)
+    rejected_seeds: list[int] = dataclasses.field(default_factory=list)
+    failed_tries: int = 0  # tries of a pile that raised (retried; see skipped.json)
+    exhausted: bool = False  # the stream's seeds ran out before --piles were accepted
+
+    def add(self, res: PileResult) -> None:
+        self.piles_done += 1
+        self.piles_skipped += bool(res.skipped)
+        self.failed_tries += len(res.failures)
+        self.attempts += res.attempts
+        self.retrievals += len(res.retrieval)
+        self.successes += res.successes
+        self.pick_places += len(res.adaptation)
+        self.reasons.update(res.reasons)
+        self.dropped.update(res.dropped)
+        self.levels.update(res.levels)
 
     @property
     def attempts_per_s(self) -> float:
@@ -578,8 +634,13 @@ class CollectStats:
         ratio = f"{self.success_ratio:.1%}" if self.retrievals else "n/a"
         sizes = ", ".join(f"{k} garments {n}" for k, n in sorted(self.levels.items(),
                                                                   reverse=True))
+        rejected = (f"; {len(self.rejected_seeds)} rejected pile(s) in all, replaced by later "
+                    "seeds" if self.rejected_seeds else "")
+        failed = (f"; {self.failed_tries} failed tries retried (see {SKIPPED})"
+                  if self.failed_tries else "")
         return (f"{self.piles_done} piles collected ({self.piles_skipped} gave no samples, "
-                f"{self.piles_already_done} already on disk) into {self.out}: "
+                f"{self.piles_already_done} already on disk{rejected}{failed}) into "
+                f"{self.out}: "
                 f"{self.retrievals} retrievals ({self.successes} successes, {ratio}"
                 f"{'; ' + sizes if sizes else ''}), "
                 f"{self.pick_places} pick-and-places, "
@@ -597,8 +658,8 @@ def check_collect_out(cfg: CollectConfig) -> pathlib.Path:
     try:
         check_output_dir(out, marker=SKIPPED)
     except CliError as e:
-        ours = out.is_dir() and any((out / name / MANIFEST).is_file()
-                                    for name in ("retrieval", "adaptation", "pick"))
+        ours = out.is_dir() and ((out / LOCK).is_file() or any(
+            (out / name / MANIFEST).is_file() for name in ("retrieval", "adaptation", "pick")))
         if not ours:
             raise CollectError(str(e)) from None
     if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
@@ -617,6 +678,19 @@ class _Sink:
         except OSError as e:
             raise CollectError(f"--out {self.root}: cannot write there ({e.strerror or e})"
                                ) from None
+        self._lock = _lock(self.root)
+        try:
+            self._open(cfg)
+        except BaseException:
+            self._unlock()
+            raise
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            self._lock.close()  # closing the file releases its flock
+            self._lock = None
+
+    def _open(self, cfg: CollectConfig) -> None:
         settings = cfg.sample_settings()
         self.writers: dict[SampleKind, ShardWriter] = {}
         for kind in cfg.kinds:
@@ -640,12 +714,14 @@ class _Sink:
 
     def _read_skipped(self) -> list[dict[str, Any]]:
         path = self.root / SKIPPED
+        self.failures: list[dict[str, Any]] = []
         if not path.is_file():
             return []
         try:
             d = json.loads(path.read_text())
             if d.get("format") != SKIPPED_FORMAT:
                 raise ValueError("not a skipped-piles record")
+            self.failures = list(d.get("failures", []))
             return [dict(scene=str(p["scene"]), pile_seed=int(p["pile_seed"]),
                          kind=str(p["kind"]), reason=str(p["reason"])) for p in d["piles"]]
         except (OSError, ValueError, KeyError, TypeError) as e:
@@ -677,50 +753,103 @@ class _Sink:
                                          reason=why or "no samples"))
                 wrote_skip = True
         if wrote_skip:
-            text = json.dumps({"format": SKIPPED_FORMAT, "piles": self.skipped}, indent=1)
-            atomic_write_text(self.root / SKIPPED, text)
+            self._write_skipped()
+
+    def record_failures(self, res: PileResult) -> None:
+        """Exceptions of failed tries of a pile (kept with the skipped piles' record)."""
+        if res.failures:
+            self.failures.append(dict(scene=res.job.scene, pile_seed=res.job.pile_seed,
+                                      failures=list(res.failures)))
+            self._write_skipped()
+
+    def _write_skipped(self) -> None:
+        text = json.dumps({"format": SKIPPED_FORMAT, "piles": self.skipped,
+                           "failures": self.failures}, indent=1)
+        atomic_write_text(self.root / SKIPPED, text)
+
+    def rejected(self) -> set[tuple[str, int]]:
+        """Piles that gave no sample of any kind this run collects (replaced by later
+        seeds of the stream)."""
+        by_pile: dict[tuple[str, int], set[str]] = {}
+        for p in self.skipped:
+            by_pile.setdefault((p["scene"], p["pile_seed"]), set()).add(p["kind"])
+        names = {self.cfg.dir_name(k) for k in self.cfg.kinds}
+        return {pile for pile, kinds in by_pile.items() if names <= kinds}
 
     def close(self) -> None:
-        for w in self.writers.values():
-            w.close()
+        try:
+            for w in self.writers.values():
+                w.close()
+        finally:
+            self._unlock()
 
 
-def plan(cfg: CollectConfig, sink: _Sink | None = None) -> tuple[list[PileJob], int]:
-    """The jobs still to do (each asks only for the kinds not on disk) and how many piles
-    are complete already."""
+def _lock(root: pathlib.Path):
+    """An exclusive ``flock`` on ``root/collect.lock`` (released when the process ends, even
+    killed); a second collection into the same folder fails with one line."""
+    import fcntl
+
+    f = open(root / LOCK, "a+")  # noqa: SIM115 - held for the sink's lifetime
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise CollectError(f"another collection is writing into {root} (it holds "
+                           f"{root / LOCK}); wait for it to end or use another --out"
+                           ) from None
+    return f
+
+
+@dataclasses.dataclass
+class PilePlan:
+    """What a (resumed) run still has to do to reach ``cfg.piles`` accepted piles.
+
+    Attributes:
+        jobs: piles to collect (each asks only for the kinds not on disk).
+        already: accepted piles complete on disk.
+        rejected: seeds of the stream passed over: piles that gave no samples (rejected by
+            the pile generator, nothing visible, every try failed); later seeds replace them.
+        exhausted: the stream's seeds ran out before enough piles were accepted.
+    """
+
+    jobs: list[PileJob]
+    already: int
+    rejected: list[int]
+    exhausted: bool = False
+
+
+def plan(cfg: CollectConfig, sink: _Sink | None = None) -> PilePlan:
+    """Walk the run's seed stream (pile ``i``: :func:`pile_seed` ``(seed, i)``) until the
+    accepted piles on disk plus the jobs planned make ``cfg.piles``; a rejected pile is
+    replaced by the next seed, so ``--piles`` counts accepted piles."""
     done = {k: sink.done(k) for k in cfg.kinds} if sink else {k: set() for k in cfg.kinds}
-    jobs, already = [], 0
-    for i in range(cfg.piles):
+    rejected_piles = sink.rejected() if sink else set()
+    out = PilePlan([], 0, [])
+    limit = cfg.piles * SEED_STREAM_FACTOR + 16
+    for i in range(limit):
+        if out.already + len(out.jobs) >= cfg.piles:
+            break
         s = pile_seed(cfg.seed, i)
+        if (cfg.scene, s) in rejected_piles:
+            out.rejected.append(s)
+            continue
         need = {k for k in cfg.kinds if (cfg.scene, s) not in done[k]}
         if not need:
-            already += 1
+            out.already += 1
             continue
-        jobs.append(PileJob(
+        out.jobs.append(PileJob(
             scene=cfg.scene, index=i, pile_seed=s,
             retrievals=cfg.retrievals_per_pile if SampleKind.RETRIEVAL in need else 0,
             pick_places=cfg.pick_place_per_pile if SampleKind.ADAPTATION in need else 0,
             garments=cfg.garments, resolution=cfg.resolution, categories=cfg.categories,
             num_points=cfg.num_points, arch=cfg.arch, chain=cfg.chain,
             place_checkpoint=cfg.place_checkpoint))
-    return jobs, already
+    else:
+        out.exhausted = out.already + len(out.jobs) < cfg.piles
+    return out
 
 
-def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = None
-            ) -> CollectStats:
-    """Run (or resume) a collection; returns its :class:`CollectStats`. ``on_pile`` is called
-    after each pile is on disk."""
-    from tqdm import tqdm
-
-    start = time.perf_counter()
-    sink = _Sink(cfg)
-    jobs, already = plan(cfg, sink)
-    stats = CollectStats(pathlib.Path(cfg.out), cfg.piles, piles_already_done=already)
-    if cfg.max_piles is not None and len(jobs) > cfg.max_piles:
-        jobs, stats.stopped_early = jobs[:cfg.max_piles], True
-    if not jobs:
-        sink.close()
-        return stats
+def _results(cfg: CollectConfig, jobs: list[PileJob]) -> Iterator[PileResult]:
     cores = os.cpu_count() or 1
     if cfg.backend is Backend.RAY:
         workers = cfg.workers or _ray_cpus(cfg.address)
@@ -730,36 +859,69 @@ def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = N
         threads = cfg.threads_per_worker or max(1, cores // workers)
     jobs = [dataclasses.replace(j, threads=threads) for j in jobs]
     if cfg.backend is Backend.RAY:
-        results = _run_ray(jobs, workers, cfg.address)
-    elif workers == 1:
-        results = _run_in_process(jobs)  # no process to spawn for one worker
-    else:
-        results = _run_pool(jobs, workers)
-    bar = tqdm(total=len(jobs), unit="pile", desc=f"collect {cfg.scene}",
-               disable=not cfg.progress, dynamic_ncols=True)
+        return _run_ray(jobs, workers, cfg.address)
+    if workers == 1:
+        return _run_in_process(jobs)  # no process to spawn for one worker
+    return _run_pool(jobs, workers)
+
+
+def collect(cfg: CollectConfig, on_pile: Callable[[PileResult], None] | None = None
+            ) -> CollectStats:
+    """Run (or resume) a collection until ``cfg.piles`` piles are accepted (a rejected pile
+    is replaced by the next seed of the stream, in rounds); returns its
+    :class:`CollectStats`. ``on_pile`` is called after each pile is on disk. A second run
+    into the same folder fails (:class:`CollectError`) while this one holds its lock."""
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    sink = _Sink(cfg)
+    stats = CollectStats(pathlib.Path(cfg.out), cfg.piles)
+    budget = cfg.max_piles
+    bar = None
     try:
-        for res in results:
-            sink.write(res)
-            stats.piles_done += 1
-            stats.piles_skipped += bool(res.skipped)
-            stats.attempts += res.attempts
-            stats.retrievals += len(res.retrieval)
-            stats.successes += res.successes
-            stats.pick_places += len(res.adaptation)
-            stats.reasons.update(res.reasons)
-            stats.dropped.update(res.dropped)
-            stats.levels.update(res.levels)
-            stats.wall_time = time.perf_counter() - start
-            bar.update(1)
-            bar.set_postfix(attempts_per_s=f"{stats.attempts_per_s:.2f}",
-                            success=f"{stats.successes}/{stats.retrievals}")
-            if on_pile is not None:
-                on_pile(res)
+        first = True
+        while True:
+            todo = plan(cfg, sink)
+            if first:
+                stats.piles_already_done, first = todo.already, False
+            stats.rejected_seeds, stats.exhausted = list(todo.rejected), todo.exhausted
+            jobs = todo.jobs
+            if not jobs:
+                break
+            if budget is not None:
+                if budget <= 0:
+                    stats.stopped_early = True
+                    break
+                if len(jobs) > budget:
+                    jobs, stats.stopped_early = jobs[:budget], True
+                budget -= len(jobs)
+            if bar is None:
+                bar = tqdm(total=len(jobs), unit="pile", desc=f"collect {cfg.scene}",
+                           disable=not cfg.progress, dynamic_ncols=True)
+            else:  # a round of replacements for rejected piles
+                bar.total += len(jobs)
+                bar.refresh()
+            results = _results(cfg, jobs)
+            try:
+                for res in results:
+                    sink.write(res)
+                    sink.record_failures(res)
+                    stats.add(res)
+                    stats.wall_time = time.perf_counter() - start
+                    bar.update(1)
+                    bar.set_postfix(attempts_per_s=f"{stats.attempts_per_s:.2f}",
+                                    success=f"{stats.successes}/{stats.retrievals}")
+                    if on_pile is not None:
+                        on_pile(res)
+            finally:
+                close = getattr(results, "close", None)
+                if close is not None:
+                    close()  # stop the pool / cancel Ray tasks of piles not written
+            if stats.stopped_early:
+                break
     finally:
-        bar.close()
-        close = getattr(results, "close", None)
-        if close is not None:
-            close()  # stop the pool / cancel Ray tasks of piles not written
+        if bar is not None:
+            bar.close()
         sink.close()
         stats.wall_time = time.perf_counter() - start
     return stats
@@ -861,6 +1023,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(stats.summary())
     if stats.stopped_early:
         print(f"stopped after --max-piles {cfg.max_piles}; rerun to collect the rest")
+    if stats.exhausted:
+        print(f"warning: fewer than --piles {cfg.piles} accepted piles: the run's seed stream "
+              "ran out (too many rejected piles)", file=sys.stderr)
     for kind in cfg.kinds:
         print(f"  {cfg.dir_name(kind)}: {pathlib.Path(cfg.out) / cfg.dir_name(kind)}")
     return 0

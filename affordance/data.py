@@ -10,7 +10,7 @@ read as their union, which is how parallel collectors share a dataset)::
 ``manifest.json`` is the source of truth: a shard file not listed there (left by a crash
 between writing the shard and the manifest) is ignored and later overwritten::
 
-    {"format": "taichi-garment-affordance-data", "version": 1,
+    {"format": "taichi-garment-affordance-data", "version": 2,
      "sample_kind": "retrieval" | "adaptation", "num_points": N, "num_samples": int,
      "shards": [{"file": "shard-00000.npz", "num_samples": int,
                  "scenes": {scene: count}, "labels": {"0": n, "1": n, "255": n},
@@ -18,7 +18,11 @@ between writing the shard and the manifest) is ignored and later overwritten::
      "meta": {free-form collector info}, "updated": ISO-8601 UTC}
 
 Each shard is an uncompressed ``.npz`` (``np.load(allow_pickle=False)`` reads it) of ``M``
-samples stacked on the first axis, all with the same point count ``N`` (4096 in the paper):
+samples stacked on the first axis, all with the same point count ``N`` (4096 in the paper).
+Version 2 stores each distinct observed cloud once: ``clouds`` f4 (C, N, 3) and
+``cloud_index`` i4 (M,), the cloud of each sample (the samples of one pile share it);
+``points`` below is ``clouds[cloud_index]``. Version 1 shards (``points`` per sample) are
+still read, also mixed with version 2 ones in one directory:
 
 ============== ============ ==================================================================
 key            dtype, shape meaning
@@ -89,6 +93,7 @@ __all__ = [
     "ShardWriter",
     "ShardDataset",
     "read_manifest",
+    "read_shard",
     "check_samples",
     "LABEL_VALUES",
     "dataset_stats",
@@ -99,7 +104,8 @@ __all__ = [
 ]
 
 DATA_FORMAT = "taichi-garment-affordance-data"
-DATA_VERSION = 1
+DATA_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: one cloud per sample; 2: one cloud per distinct cloud
 MANIFEST = "manifest.json"
 UNLABELLED = 255
 _SHARD_RE = re.compile(r"^shard-(\d{5,})\.npz$")
@@ -292,9 +298,10 @@ def read_manifest(root: os.PathLike | str) -> dict:
         raise DataError(f"{path}: unreadable manifest ({e})") from None
     if not isinstance(m, dict) or m.get("format") != DATA_FORMAT:
         raise DataError(f"{path}: not a {DATA_FORMAT} manifest")
-    if m.get("version") != DATA_VERSION:
+    if m.get("version") not in READABLE_VERSIONS:
         raise DataError(
-            f"{path}: format version {m.get('version')}, this code reads {DATA_VERSION}"
+            f"{path}: format version {m.get('version')}, this code reads "
+            f"{', '.join(str(v) for v in READABLE_VERSIONS)}"
         )
     try:
         SampleKind(m["sample_kind"])
@@ -368,6 +375,8 @@ class ShardWriter:
                 m["num_points"] = int(num_points)
             if meta:
                 m["meta"] = {**m.get("meta", {}), **dict(meta)}
+            # New shards are written in the current format; this code reads both.
+            m["version"] = DATA_VERSION
             self._manifest = m
         else:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -430,7 +439,8 @@ class ShardWriter:
             return None
         arrays = _stack(self._buffer, self.sample_kind)
         name = f"shard-{self._next:05d}.npz"
-        atomic_write(self.root / name, lambda f: np.savez(f, **arrays))
+        stored = _share_clouds(arrays)
+        atomic_write(self.root / name, lambda f: np.savez(f, **stored))
         labels = collections.Counter(int(v) for v in arrays["label"])
         scenes = collections.Counter(str(v) for v in arrays["scene"])
         piles = sorted({(str(s), int(p)) for s, p in zip(arrays["scene"], arrays["pile_seed"])})
@@ -493,6 +503,29 @@ def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]
     return out
 
 
+def _share_clouds(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stored form of a shard: ``points`` (M, N, 3) as its distinct ``clouds`` and each
+    sample's ``cloud_index`` (the samples of one pile share one observation)."""
+    out = {k: v for k, v in arrays.items() if k != "points"}
+    points = arrays["points"]
+    seen: dict[bytes, int] = {}  # exact bytes: only bit-identical clouds are shared
+    index = np.array([seen.setdefault(np.ascontiguousarray(c).tobytes(), len(seen))
+                      for c in points], dtype=np.int32)
+    first = np.unique(index, return_index=True)[1]  # in order of first occurrence
+    out["clouds"] = points[first]
+    out["cloud_index"] = index
+    return out
+
+
+def read_shard(path: os.PathLike | str, sample_kind: SampleKind | str) -> dict[str, np.ndarray]:
+    """Every field of one shard (either format version) with ``points`` per sample."""
+    path = pathlib.Path(path)
+    keys = _FIELDS[SampleKind(sample_kind)]
+    with np.load(path, allow_pickle=False) as z:
+        expect = len(z["label"])
+    return _load_shard(path, keys, expect)
+
+
 def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: shard listed in the manifest is missing")
@@ -502,10 +535,19 @@ def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[st
                         "delete it and its manifest entry, or collect that pile again")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in keys if k not in z.files]
+            files = set(z.files)
+            shared = "points" not in files and {"clouds", "cloud_index"} <= files
+            stored = [k for k in keys if not (shared and k == "points")]
+            missing = [k for k in stored if k not in files]
             if missing:
                 raise DataError(f"{path}: shard lacks {missing}")
-            out = {k: z[k] for k in keys}
+            out = {k: z[k] for k in stored}
+            if shared and "points" in keys:
+                clouds, index = z["clouds"], z["cloud_index"]
+                if index.ndim != 1 or len(index) and not (
+                        0 <= index.min() and index.max() < len(clouds)):
+                    raise DataError(f"{path}: cloud_index outside its {len(clouds)} clouds")
+                out["points"] = clouds[index]
     except DataError:
         raise
     except Exception as e:  # zipfile / numpy raise many types for a damaged file

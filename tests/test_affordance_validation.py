@@ -32,7 +32,7 @@ def _dataset(root, corrupt=None):
 
 
 def _nan_points(a):
-    a["points"][2, 5, 1] = np.nan
+    a["clouds"][2, 5, 1] = np.nan  # the cloud of sample 2 (one per pile here)
 
 
 def _bad_label(a):

@@ -24,6 +24,7 @@ from affordance.data import (
     SampleKind,
     ShardDataset,
     read_manifest,
+    read_shard,
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -41,8 +42,8 @@ def _load(root: pathlib.Path, kind: SampleKind) -> dict[str, np.ndarray]:
     m = read_manifest(root / kind.value)
     parts = []
     for sh in m["shards"]:
-        with np.load(root / kind.value / sh["file"]) as z:
-            parts.append({k: z[k] for k in z.files if k != "categories"})
+        shard = read_shard(root / kind.value / sh["file"], kind)  # clouds per sample
+        parts.append({k: v for k, v in shard.items() if k != "categories"})
     a = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     keys = ([a["action_index"]] if kind is SampleKind.RETRIEVAL
             else [a["place_index"], a["pick_index"]])
@@ -146,7 +147,8 @@ def _fake(kind: SampleKind, seed: int):
 
 def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
     cfg = _cfg(tmp_path, num_points=16)
-    jobs, done = C.plan(cfg)
+    todo = C.plan(cfg)
+    jobs, done = todo.jobs, todo.already
     assert done == 0 and [j.pile_seed for j in jobs] == [C.pile_seed(7, i) for i in range(3)]
     s0, s1 = C.pile_seed(7, 0), C.pile_seed(7, 1)
     # Pile 0 fully on disk; pile 1's retrieval shard written, its adaptation one not (a
@@ -155,13 +157,16 @@ def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
     sink.writers[SampleKind.RETRIEVAL].extend([_fake(SampleKind.RETRIEVAL, s) for s in (s0, s1)])
     sink.writers[SampleKind.ADAPTATION].add(_fake(SampleKind.ADAPTATION, s0))
     sink.close()
-    jobs, done = C.plan(cfg, C._Sink(cfg))
-    assert done == 1
+    todo = C.plan(cfg, C._Sink(cfg))
+    jobs = todo.jobs
+    assert todo.already == 1 and todo.rejected == []
     assert [(j.index, j.retrievals, j.pick_places) for j in jobs] == [(1, 0, Q), (2, R, Q)]
-    # A pile that gave no samples is recorded, so it is not redone either.
+    # A pile that gave no samples is recorded, so it is not redone either: the next seed of
+    # the stream takes its place (--piles counts accepted piles).
     C._Sink(cfg).write(C.PileResult(jobs[1], [], [], {}, {}, skipped="pile: spilled"))
-    jobs, done = C.plan(cfg, C._Sink(cfg))
-    assert done == 2 and [j.index for j in jobs] == [1]
+    todo = C.plan(cfg, C._Sink(cfg))
+    assert todo.already == 1 and [j.index for j in todo.jobs] == [1, 3]
+    assert todo.rejected == [C.pile_seed(7, 2)] and not todo.exhausted
     with pytest.raises(C.CollectError, match="other settings"):
         C._Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
     with pytest.raises(C.CollectError, match="other settings"):
