@@ -76,6 +76,7 @@ from .evaluation.run import evaluate
 from .evaluation.stats import Z95, summarise, wilson_interval
 from .modules import PAPER_HIGH_THRESHOLD
 from .policy import PolicyError, Stage, policy_names
+from .progress import LOG, log_to_stderr
 
 __all__ = [
     "EVAL_SEED_BASE",
@@ -185,7 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         stage = prepare_output(pathlib.Path(config.out), marker="results.json")
         with stage:
             factory = checkpoint_factory(config)
-            progress = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+            log_to_stderr()
+            progress = None if a.quiet else LOG.info
             report = evaluate(config, factory, progress)
             staged = write_report(report, stage.path)
             stage.commit()

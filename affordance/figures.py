@@ -85,7 +85,10 @@ def affordance_heatmaps(rows: Sequence[tuple[str, Any]], path: os.PathLike | str
             best = int(np.argmax(scores))
             ax.scatter(*uv[best], s=120, facecolors="none", edgecolors="red", linewidths=1.5)
             extra = f", P_high {maps.p_high:.2f}" if col == "retrieval" else ""
-            ax.set_title(f"{col} (max {scores.max():.2f}{extra})", fontsize=10)
+            # The colour scale is fixed to [0, 1] (maps compare across panels and runs);
+            # the title gives the range the scores actually span.
+            ax.set_title(f"{col} (range [{scores.min():.4f}, {scores.max():.4f}]{extra})",
+                         fontsize=10)
             if col == "place" and maps.pick_index is not None:
                 ax.scatter(*uv[maps.pick_index], s=80, marker="x", c="white")
     if sc is not None:
@@ -104,7 +107,8 @@ def _rate(s: Mapping[str, Any]) -> tuple[float, float, float]:
 
 def success_bars(results: Mapping[str, Mapping[str, Mapping[str, Any]]],
                  path: os.PathLike | str) -> pathlib.Path:
-    """``results``: scene -> policy -> summary (``success_rate``, ``ci95``, ``retrievals``)."""
+    """``results``: scene -> policy -> summary (``success_rate``, ``ci95``, ``successes``,
+    ``attempts``); each bar is labelled successes/attempts."""
     scenes = list(results)
     fig, axes = plt.subplots(1, len(scenes), figsize=(max(5.0, 1.0 + 0.7 * max(
         len(v) for v in results.values())) * len(scenes), 4.2), squeeze=False)
@@ -117,7 +121,8 @@ def success_bars(results: Mapping[str, Mapping[str, Mapping[str, Any]]],
         ax.errorbar(x, np.nan_to_num(rates[:, 0]), yerr=err, fmt="none", ecolor="k", capsize=3)
         for xi, n in zip(x, names):
             s = results[scene][n]
-            ax.text(xi, 0.01, f"{s['successes']}/{s['retrievals']}", ha="center", va="bottom",
+            # The rate's own numerator and denominator: successes / attempts.
+            ax.text(xi, 0.01, f"{s['successes']}/{s['attempts']}", ha="center", va="bottom",
                     fontsize=7)
         ax.set_xticks(x, names, rotation=35, ha="right")
         ax.set_ylim(0, 1)

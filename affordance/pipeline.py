@@ -37,6 +37,7 @@ from taichi_garment.atomic import atomic_write
 from .collect import CollectConfig, CollectError, collect, pile_seed
 from .data import DataError
 from .modules import PAPER_HIGH_THRESHOLD
+from .progress import format_auroc
 
 __all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "check_pipeline_out", "run",
            "save_heatmap", "main"]
@@ -84,18 +85,27 @@ class PipelineResult:
 def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, title: str,
                  view: tuple[float, float] = (30.0, -60.0)) -> None:
     """3-D scatter of ``points`` (N, 3) m coloured by ``scores`` (N,), seen from ``view``
-    (elevation, azimuth in degrees). The colours span the scores' own range, so that a
-    barely trained model's small differences still show; the colour bar gives the values."""
-    # The object API, not pyplot: no global backend switch in the host process.
+    (elevation, azimuth in degrees). The colour scale is fixed to [0, 1], so maps of
+    different models and piles compare; ``title`` should give the scores' actual range
+    (a barely trained model's 0.5686-0.5720 is one colour, not the full colour bar)."""
+    fig = heatmap_figure(points, scores, title, view)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
+
+
+def heatmap_figure(points: np.ndarray, scores: np.ndarray, title: str,
+                   view: tuple[float, float] = (30.0, -60.0)):
+    """The figure of :func:`save_heatmap` (scores on the fixed [0, 1] colour scale). The
+    object API, not pyplot: no global backend switch in the host process."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(7, 6))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
-    lo = float(scores.min())
     sc = ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=scores, cmap="viridis",
-                    vmin=lo, vmax=max(float(scores.max()), lo + 1e-3), s=4, depthshade=False)
+                    vmin=0.0, vmax=1.0, s=4, depthshade=False)
     ax.view_init(elev=view[0], azim=view[1])
     ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title=title)
     # Equal axis scales: the pile's shape, not a stretched one.
@@ -104,9 +114,7 @@ def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, tit
                          (ax.set_xlim, ax.set_ylim, ax.set_zlim)):
         setter(c - span, c + span)
     fig.colorbar(sc, ax=ax, shrink=0.7, label="predicted retrieval affordance")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    return fig
 
 
 def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int, arch: str = DEFAULT_ARCH):
@@ -188,7 +196,7 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     # As the scene camera sees it: matplotlib's azimuth is where the eye is, opposite to
     # the camera's viewing yaw.
     save_heatmap(heatmap, obs.points, scores,
-                 f"{scene} pile {s}: A_retrieve in [{scores.min():.2f}, {scores.max():.2f}],"
+                 f"{scene} pile {s}: A_retrieve in [{scores.min():.4f}, {scores.max():.4f}],"
                  f" P_high {p_high:.2f}", view=(cam.pitch_deg, cam.yaw_deg + 180.0))
     atomic_write(npz, lambda f: np.savez(f, points=obs.points, scores=scores,
                                          pile_seed=np.int64(s)))
@@ -246,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"done: {r.samples} retrieval samples (success ratio {r.success_ratio:.1%}), "
-          f"held-out AUROC {r.val_auroc:.3f}")
+          f"held-out AUROC {format_auroc(r.val_auroc)}")
     print(f"  data:       {r.data}")
     print(f"  checkpoint: {r.checkpoint}")
     print(f"  heat map:   {r.heatmap} (scores in {r.heatmap_data})")

@@ -76,6 +76,7 @@ from .modules import (
     config_class,
     high_affordance_ratio,
 )
+from .progress import LOG, Progress, format_auroc, log_to_stderr
 
 __all__ = [
     "Device",
@@ -437,6 +438,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         model.load_state_dict(loaded.state_dict())
 
     summary = dict(data_summary or {})
+    epochs = Progress(max(1, cfg.epochs - done))  # this session's epochs: total and ETA
     for epoch in range(done + 1, cfg.epochs + 1):
         # Seeds from (seed, epoch): a resumed run draws the same batches and dropout masks
         # as an uninterrupted one, with no RNG state in the checkpoint.
@@ -506,8 +508,10 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         _write_curve(out / "curve.png", history, f"{cfg.module.value} affordance")
         done = epoch
         if cfg.progress:
-            tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f} val {row['val_loss']:.4f}"
-                       f" acc {row['val_accuracy']:.3f} auroc {row['val_auroc']:.3f}")
+            LOG.info(epochs.step(
+                f"epoch {epoch}/{cfg.epochs}: train {row['train_loss']:.4f} val "
+                f"{row['val_loss']:.4f} acc {row['val_accuracy']:.3f} auroc "
+                f"{format_auroc(row['val_auroc'])}"))
     return TrainResult(out, last_path, best_path if best_path.exists() else None, done, step,
                        history, model)
 
@@ -516,6 +520,29 @@ def _threshold_value(calibration: HighThreshold | None) -> float:
     if calibration is None or calibration.threshold is None:
         return float("nan")
     return calibration.threshold
+
+
+# What may change on --resume: how long, where it runs and what it prints.
+_RESUMABLE_CHANGES = ("epochs", "out", "resume", "progress", "device", "init_from")
+
+
+def _check_resume_settings(cfg: TrainConfig, last: pathlib.Path) -> None:
+    """A resumed run continues the same training: refuse other settings (one line)."""
+    try:
+        _, meta = load_checkpoint(last, kind=cfg.module)
+    except CheckpointError as e:
+        raise TrainError(str(e)) from None
+    old = dict(meta.extra.get("train_config") or {})
+    new = cfg.to_dict()
+    for key in ("data", "retrieval_checkpoint"):  # the same file, however it is spelled
+        for d in (old, new):
+            if d.get(key):
+                d[key] = str(pathlib.Path(d[key]).resolve())
+    diff = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in new.items()
+            if k not in _RESUMABLE_CHANGES and k in old and old[k] != v]
+    if diff:
+        raise TrainError(f"--resume with other settings than {last} was trained with "
+                         f"({'; '.join(diff)}): give the same ones, or train into another --out")
 
 
 def check_train_inputs(cfg: TrainConfig, *, online: bool = False) -> None:
@@ -544,6 +571,8 @@ def check_train_inputs(cfg: TrainConfig, *, online: bool = False) -> None:
         pass  # the online stage writes online.pt, and replaces it
     elif cfg.resume and not last.is_file():
         raise TrainError(f"{last}: nothing to resume (no last.pt)")
+    elif cfg.resume:
+        _check_resume_settings(cfg, last)
     if not cfg.resume and last.exists():
         raise TrainError(f"{last} exists: pass --resume to continue, or pick another --out")
     for flag, path in (("--init-from", cfg.init_from),
@@ -674,6 +703,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return status
     if a.threads > 0:
         torch.set_num_threads(a.threads)
+    log_to_stderr()
     try:
         cfg = TrainConfig(
             module=a.module, data=a.data, out=str(a.out), scene=a.scene, epochs=a.epochs,

@@ -469,4 +469,5 @@ def test_unbuildable_pile_is_replaced_by_the_next_seed(ti_cpu, tmp_path, monkeyp
     used = {e["pile_seed"] for r in report.results["sofa"].values() for e in r["episodes"]}
     assert used == {eval_pile_seed(cfg.seed, 1)}  # the next seed, for both policies
     assert report.to_dict()["seeds"]["skipped"]["sofa"][0]["pile_seed"] == bad
-    assert "replaced by the next ones" in write_report(report, tmp_path)["markdown"].read_text()
+    md = write_report(report, tmp_path)["markdown"].read_text()
+    assert "replaced by the next ones" in md and str(bad) not in md  # counted, not named

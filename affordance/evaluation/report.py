@@ -82,14 +82,22 @@ def format_table(report: EvalReport) -> str:
     return "\n".join(lines)
 
 
+def _base(seed_base: int) -> str:
+    """``10**6`` or ``2*10**6``: the block's base as the scheme writes it (no seed number
+    in results.md is a pile that was replaced)."""
+    k, rest = divmod(seed_base, 10**6)
+    return str(seed_base) if rest else ("10**6" if k == 1 else f"{k}*10**6")
+
+
 def _markdown(report: EvalReport) -> str:
     c = report.config
     head = [
         "# Retrieval evaluation",
         "",
         f"Split `{c.split.value}`, {c.episodes} episode(s) per scene, seed {c.seed}; "
-        f"pile seeds {c.pile_seeds()[0]}..{c.pile_seeds()[-1]} (training piles use 63-bit "
-        "hashed seeds). Every policy ran on the same piles.",
+        f"pile seeds {_base(c.split.seed_base)} + {c.seed}*{SEEDS_PER_RUN} + i, the first "
+        f"{c.episodes} that gave a pile (training piles use 63-bit hashed seeds; "
+        "results.json lists the seeds). Every policy ran on the same piles.",
         "Success rate = successful retrievals / attempts (retrievals and failed "
         "adaptations, each of which ends its episode), 95 % Wilson interval; "
         "decision s = the policy's mean time per step.",
@@ -99,9 +107,10 @@ def _markdown(report: EvalReport) -> str:
         head.insert(3, f"Piles of the held-out category `{c.held_out_category}` only.")
     for scene, skipped in report.skipped.items():
         if skipped:
-            seeds = ", ".join(str(x["pile_seed"]) for x in skipped)
+            # Counted, not named: a replaced seed is no pile of this report (results.json
+            # keeps them, with the reason, under seeds.skipped).
             head.insert(-1, f"{scene}: {len(skipped)} seed(s) gave no acceptable pile and were "
-                            f"replaced by the next ones: {seeds}.")
+                            "replaced by the next ones (see results.json).")
     rows = [list(_COLUMNS)] + _rows(report)
     table = ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(_COLUMNS)]
     table += ["| " + " | ".join(r) + " |" for r in rows[1:]]

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ..policy import AffordancePolicy, EnvAware
+from ..progress import Progress
 from .checkpoints import PolicyFactory, checkpoint_factory
 from .config import MAX_ROUNDS, SEEDS_PER_RUN, EvalConfig, EvalError, eval_pile_seed
 from .episodes import Capture, policy_rng, run_episode
@@ -45,6 +46,8 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     heatmaps: dict[str, tuple[AffordancePolicy, Any, Any]] = {}
     skipped: dict[str, list[dict[str, Any]]] = {}
     seeds = config.pile_seeds()
+    # One unit per (scene, episode, policy): the report line of each carries total and ETA.
+    tracker = Progress(len(config.scenes) * config.episodes * len(config.policies))
     for scene in config.scenes:
         env = _make_env(config, scene)
         policies = {name: factory(scene, name, policy_rng(config.seed, scene, 0))
@@ -74,8 +77,11 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
                 if capture is not None:
                     heatmaps[scene] = (policy, capture.before, capture.after)
                 if progress:
-                    progress(f"{scene} episode {i + 1}/{len(seeds)} (pile {pile_seed}) {name}: "
-                             f"{record['retrieved']} retrieved, {record['end']}")
+                    progress(tracker.step(
+                             f"{scene} episode {i + 1}/{len(seeds)} (pile {pile_seed}) {name}: "
+                             f"{record['retrieved']} retrieved, {record['end']}"))
+                else:
+                    tracker.step()
         results[scene] = {name: {**summarise(eps), **_threshold(policies[name]),
                                  "episodes": eps}
                           for name, eps in episodes.items()}
