@@ -59,7 +59,6 @@ CLI: ``python -m affordance.dataset stats DIR``.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import datetime
@@ -907,14 +906,20 @@ def _print_stats(st: Mapping[str, Any]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    from scenes.cli import parse_command_line
+    from taichi_garment.validation import ArgumentParser
+
+    p = ArgumentParser(
         prog="python -m affordance.dataset", description="Inspect an affordance dataset directory."
     )
-    sub = p.add_subparsers(dest="command", required=True)
+    # Subcommand parsers of the same class: their errors are one line too.
+    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     st = sub.add_parser("stats", help="counts per scene, label balance, category mix")
     st.add_argument("dir", help="dataset directory (or a root of per-worker directories)")
     st.add_argument("--json", action="store_true", help="print the stats as JSON")
-    args = p.parse_args(argv)
+    args, status = parse_command_line(p, argv)
+    if args is None:
+        return status
     try:
         groups = _kind_groups(pathlib.Path(args.dir))
         stats = [dataset_stats(g[0] if len(groups) > 1 and len(g) == 1 else args.dir, g)

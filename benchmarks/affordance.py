@@ -32,6 +32,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from affordance.modules import ModuleKind, build_model  # noqa: E402
+from scenes.config import OBSERVATION_POINTS  # noqa: E402
 
 TARGET_MS = 50.0
 
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
-    p.add_argument("--points", type=int, default=4096, help="cloud size (default %(default)s)")
+    p.add_argument("--points", type=int, default=OBSERVATION_POINTS,
+                   help="cloud size (default %(default)s)")
     p.add_argument("--runs", type=int, default=20, help="timed inference runs")
     p.add_argument("--warmup", type=int, default=3, help="untimed runs first")
     p.add_argument("--train-batch", type=int, default=16)

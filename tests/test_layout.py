@@ -1,6 +1,7 @@
 """Package layering: the simulator knows nothing about scenes or learning."""
 
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -42,3 +43,19 @@ def test_grid_cloth_layout():
     with pytest.raises(ValueError, match="plane"):
         grid_cloth(3, 0.2, plane="yz")
     np.testing.assert_array_equal(np.unique(f), np.arange(9))  # every vertex used
+
+
+def test_one_home_per_knob_in_the_affordance_package():
+    """Sizes and limits come from scenes.config, parsers from scenes.cli: no affordance
+    module restates them (a grep, so a new copy fails here rather than drifting)."""
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1] / "affordance"
+    sources = {p: p.read_text() for p in root.rglob("*.py")}
+    assert len(sources) > 10
+    for path, text in sources.items():
+        code = "\n".join(ln.split("#")[0] for ln in text.splitlines()
+                         if not ln.strip().startswith(("#", '"', "'")))
+        assert not re.search(r"=\s*4096\b", code), f"{path}: observation size restated"
+        assert not re.search(r"<=\s*9\b|0\.005\s*<=", code), f"{path}: pile limits restated"
+        assert "argparse.ArgumentParser(" not in code, f"{path}: a parser not from scenes.cli"
