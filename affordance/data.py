@@ -10,7 +10,7 @@ read as their union, which is how parallel collectors share a dataset)::
 ``manifest.json`` is the source of truth: a shard file not listed there (left by a crash
 between writing the shard and the manifest) is ignored and later overwritten::
 
-    {"format": "taichi-garment-affordance-data", "version": 1,
+    {"format": "taichi-garment-affordance-data", "version": 2,
      "sample_kind": "retrieval" | "adaptation", "num_points": N, "num_samples": int,
      "shards": [{"file": "shard-00000.npz", "num_samples": int,
                  "scenes": {scene: count}, "labels": {"0": n, "1": n, "255": n},
@@ -18,7 +18,11 @@ between writing the shard and the manifest) is ignored and later overwritten::
      "meta": {free-form collector info}, "updated": ISO-8601 UTC}
 
 Each shard is an uncompressed ``.npz`` (``np.load(allow_pickle=False)`` reads it) of ``M``
-samples stacked on the first axis, all with the same point count ``N`` (4096 in the paper):
+samples stacked on the first axis, all with the same point count ``N`` (4096 in the paper).
+Version 2 stores each distinct observed cloud once: ``clouds`` f4 (C, N, 3) and
+``cloud_index`` i4 (M,), the cloud of each sample (the samples of one pile share it);
+``points`` below is ``clouds[cloud_index]``. Version 1 shards (``points`` per sample) are
+still read, also mixed with version 2 ones in one directory:
 
 ============== ============ ==================================================================
 key            dtype, shape meaning
@@ -55,7 +59,6 @@ CLI: ``python -m affordance.dataset stats DIR``.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import datetime
@@ -65,6 +68,7 @@ import os
 import pathlib
 import re
 import sys
+import zipfile
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -82,12 +86,15 @@ __all__ = [
     "UNLABELLED",
     "DataError",
     "SampleKind",
-    "Split",
+    "DataSplit",
     "RetrievalSample",
     "AdaptationSample",
     "ShardWriter",
     "ShardDataset",
     "read_manifest",
+    "read_shard",
+    "check_samples",
+    "LABEL_VALUES",
     "dataset_stats",
     "pile_in_val",
     "PlaceSource",
@@ -96,7 +103,8 @@ __all__ = [
 ]
 
 DATA_FORMAT = "taichi-garment-affordance-data"
-DATA_VERSION = 1
+DATA_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: one cloud per sample; 2: one cloud per distinct cloud
 MANIFEST = "manifest.json"
 UNLABELLED = 255
 _SHARD_RE = re.compile(r"^shard-(\d{5,})\.npz$")
@@ -123,7 +131,7 @@ class PlaceSource(enum.Enum):
     PLACE_MODULE = "place_module"  # the place module's argmax for the pick (second pass)
 
 
-class Split(enum.Enum):
+class DataSplit(enum.Enum):
     TRAIN = "train"
     VAL = "val"
     ALL = "all"
@@ -279,8 +287,7 @@ def _now() -> str:
 def read_manifest(root: os.PathLike | str) -> dict:
     """The manifest of one dataset directory, validated; :class:`DataError` otherwise."""
     root = pathlib.Path(root)
-    if not root.is_dir():
-        raise DataError(f"{root}: no such dataset directory")
+    _require_dataset_dir(root)
     path = root / MANIFEST
     if not path.is_file():
         raise DataError(f"{root}: no {MANIFEST} (not a dataset directory)")
@@ -290,9 +297,10 @@ def read_manifest(root: os.PathLike | str) -> dict:
         raise DataError(f"{path}: unreadable manifest ({e})") from None
     if not isinstance(m, dict) or m.get("format") != DATA_FORMAT:
         raise DataError(f"{path}: not a {DATA_FORMAT} manifest")
-    if m.get("version") != DATA_VERSION:
+    if m.get("version") not in READABLE_VERSIONS:
         raise DataError(
-            f"{path}: format version {m.get('version')}, this code reads {DATA_VERSION}"
+            f"{path}: format version {m.get('version')}, this code reads "
+            f"{', '.join(str(v) for v in READABLE_VERSIONS)}"
         )
     try:
         SampleKind(m["sample_kind"])
@@ -307,9 +315,17 @@ def read_manifest(root: os.PathLike | str) -> dict:
     return m
 
 
-def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+def _require_dataset_dir(root: pathlib.Path) -> None:
+    """DataError unless ``root`` is a folder (a file and a missing path are told apart)."""
+    if root.is_file():
+        raise DataError(f"{root} is a file, not a dataset directory (give the folder that "
+                        f"holds {MANIFEST})")
     if not root.is_dir():
         raise DataError(f"{root}: no such dataset directory")
+
+
+def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    _require_dataset_dir(root)
     if (root / MANIFEST).is_file():
         return [root]
     subs = sorted(p for p in root.iterdir() if (p / MANIFEST).is_file())
@@ -358,6 +374,8 @@ class ShardWriter:
                 m["num_points"] = int(num_points)
             if meta:
                 m["meta"] = {**m.get("meta", {}), **dict(meta)}
+            # New shards are written in the current format; this code reads both.
+            m["version"] = DATA_VERSION
             self._manifest = m
         else:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -420,7 +438,8 @@ class ShardWriter:
             return None
         arrays = _stack(self._buffer, self.sample_kind)
         name = f"shard-{self._next:05d}.npz"
-        atomic_write(self.root / name, lambda f: np.savez(f, **arrays))
+        stored = _share_clouds(arrays)
+        atomic_write(self.root / name, lambda f: np.savez(f, **stored))
         labels = collections.Counter(int(v) for v in arrays["label"])
         scenes = collections.Counter(str(v) for v in arrays["scene"])
         piles = sorted({(str(s), int(p)) for s, p in zip(arrays["scene"], arrays["pile_seed"])})
@@ -483,18 +502,57 @@ def _stack(samples: Sequence[Sample], kind: SampleKind) -> dict[str, np.ndarray]
     return out
 
 
+def _share_clouds(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stored form of a shard: ``points`` (M, N, 3) as its distinct ``clouds`` and each
+    sample's ``cloud_index`` (the samples of one pile share one observation)."""
+    out = {k: v for k, v in arrays.items() if k != "points"}
+    points = arrays["points"]
+    seen: dict[bytes, int] = {}  # exact bytes: only bit-identical clouds are shared
+    index = np.array([seen.setdefault(np.ascontiguousarray(c).tobytes(), len(seen))
+                      for c in points], dtype=np.int32)
+    first = np.unique(index, return_index=True)[1]  # in order of first occurrence
+    out["clouds"] = points[first]
+    out["cloud_index"] = index
+    return out
+
+
+def read_shard(path: os.PathLike | str, sample_kind: SampleKind | str) -> dict[str, np.ndarray]:
+    """Every field of one shard (either format version) with ``points`` per sample."""
+    path = pathlib.Path(path)
+    keys = _FIELDS[SampleKind(sample_kind)]
+    with np.load(path, allow_pickle=False) as z:
+        expect = len(z["label"])
+    return _load_shard(path, keys, expect)
+
+
 def _load_shard(path: pathlib.Path, keys: Sequence[str], expect: int) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: shard listed in the manifest is missing")
+    if not zipfile.is_zipfile(path):
+        # np.load would try it as a pickle and advise allow_pickle=True: never do that.
+        raise DataError(f"{path}: not an npz shard (damaged or not written by this code); "
+                        "delete it and its manifest entry, or collect that pile again")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in keys if k not in z.files]
+            files = set(z.files)
+            shared = "points" not in files and {"clouds", "cloud_index"} <= files
+            stored = [k for k in keys if not (shared and k == "points")]
+            missing = [k for k in stored if k not in files]
             if missing:
                 raise DataError(f"{path}: shard lacks {missing}")
-            out = {k: z[k] for k in keys}
+            out = {k: z[k] for k in stored}
+            if shared and "points" in keys:
+                clouds, index = z["clouds"], z["cloud_index"]
+                if index.ndim != 1 or len(index) and not (
+                        0 <= index.min() and index.max() < len(clouds)):
+                    raise DataError(f"{path}: cloud_index outside its {len(clouds)} clouds")
+                out["points"] = clouds[index]
     except DataError:
         raise
     except Exception as e:  # zipfile / numpy raise many types for a damaged file
+        if "pickle" in str(e):  # numpy's text advises allow_pickle=True: unsafe, not ours
+            raise DataError(f"{path}: holds pickled objects, not a shard of this format"
+                            ) from None
         raise DataError(f"{path}: unreadable shard ({type(e).__name__}: {e})") from None
     bad = [k for k, v in out.items() if len(v) != expect]
     if bad:
@@ -509,9 +567,51 @@ def _pad_cols(arrays: list[np.ndarray]) -> np.ndarray:
     )
 
 
+LABEL_VALUES = (0, 1, UNLABELLED)
+"""The labels the format allows: failure, success, not labelled yet."""
+_INDEX_KEYS = ("action_index", "pick_index", "place_index")
+
+
+def check_samples(arrays: Mapping[str, np.ndarray], where: str, *,
+                  labels: Sequence[int] = LABEL_VALUES) -> None:
+    """Refuse, with one :class:`DataError` line naming ``where``, samples that no module
+    may learn from: non-finite ``points`` / ``points_after``, a label outside ``labels``
+    (the format's 0, 1 and 255), or a supervised index outside the cloud. The one check of
+    ``train`` (every shard it loads, and in-memory :class:`~affordance.train.ArrayData`)
+    and ``dataset stats``, so both accept and refuse the same data."""
+    n_points = None
+    for key in ("points", "points_after"):
+        if key not in arrays:
+            continue
+        a = np.asarray(arrays[key])
+        n_points = a.shape[1] if a.ndim == 3 else n_points
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            raise DataError(f"{where}: {int(bad.sum())} sample(s) with non-finite {key} "
+                            f"(first: sample {int(np.flatnonzero(bad)[0])})")
+    if "label" in arrays:
+        lab = np.asarray(arrays["label"])
+        bad = ~np.isin(lab, labels)
+        if bad.any():
+            allowed = ", ".join(str(v) for v in labels[:-1]) + f" or {labels[-1]}"
+            found = sorted({float(v) if lab.dtype.kind == "f" else int(v) for v in lab[bad]})
+            raise DataError(f"{where}: labels must be {allowed}; found {found[:5]} in "
+                            f"{int(bad.sum())} sample(s)")
+    if n_points is not None:
+        for key in _INDEX_KEYS:
+            if key in arrays:
+                idx = np.asarray(arrays[key])
+                bad = (idx < 0) | (idx >= n_points)
+                if bad.any():
+                    raise DataError(f"{where}: {key} out of range [0, {n_points}) in "
+                                    f"{int(bad.sum())} sample(s)")
+
+
 def _load_dirs(
     dirs: Sequence[pathlib.Path], keys: Sequence[str], kind: SampleKind | None
 ) -> tuple[dict[str, np.ndarray], SampleKind, int]:
+    """The ``keys`` of every shard of ``dirs``; every shard is read whole and checked
+    (:func:`check_samples`), whatever ``keys`` asks for."""
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     kinds, npts = set(), set()
     for d in dirs:
@@ -522,7 +622,8 @@ def _load_dirs(
         kinds.add(k)
         npts.add(int(m["num_points"]))
         for sh in m["shards"]:
-            arr = _load_shard(d / sh["file"], keys, int(sh["num_samples"]))
+            arr = _load_shard(d / sh["file"], _FIELDS[k], int(sh["num_samples"]))
+            check_samples(arr, str(d / sh["file"]))
             for key in keys:
                 parts[key].append(arr[key])
     if len(kinds) > 1 or len(npts - {0}) > 1:
@@ -644,7 +745,7 @@ class ShardDataset(Dataset):
         self,
         root: os.PathLike | str,
         kind: ModuleKind | str,
-        split: Split | str = Split.TRAIN,
+        split: DataSplit | str = DataSplit.TRAIN,
         val_fraction: float = 0.1,
         seed: int = 0,
         *,
@@ -653,7 +754,7 @@ class ShardDataset(Dataset):
     ) -> None:
         self.root = pathlib.Path(root)
         self.kind = ModuleKind.parse(kind)
-        self.split = Split(split)
+        self.split = DataSplit(split)
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
         self.sample_kind = SampleKind.for_module(self.kind)
@@ -666,9 +767,9 @@ class ShardDataset(Dataset):
             if not keep.any():
                 found = sorted(set(arrays["scene"].tolist()))
                 raise DataError(f"{self.root}: no samples of scene {scene!r}; scenes: {found}")
-        if self.split is not Split.ALL:
+        if self.split is not DataSplit.ALL:
             val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction, seed)
-            sub = val if self.split is Split.VAL else ~val
+            sub = val if self.split is DataSplit.VAL else ~val
             idx = np.flatnonzero(keep)[sub]
         else:
             idx = np.flatnonzero(keep)
@@ -805,14 +906,20 @@ def _print_stats(st: Mapping[str, Any]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    from scenes.cli import parse_command_line
+    from taichi_garment.validation import ArgumentParser
+
+    p = ArgumentParser(
         prog="python -m affordance.dataset", description="Inspect an affordance dataset directory."
     )
-    sub = p.add_subparsers(dest="command", required=True)
+    # Subcommand parsers of the same class: their errors are one line too.
+    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     st = sub.add_parser("stats", help="counts per scene, label balance, category mix")
     st.add_argument("dir", help="dataset directory (or a root of per-worker directories)")
     st.add_argument("--json", action="store_true", help="print the stats as JSON")
-    args = p.parse_args(argv)
+    args, status = parse_command_line(p, argv)
+    if args is None:
+        return status
     try:
         groups = _kind_groups(pathlib.Path(args.dir))
         stats = [dataset_stats(g[0] if len(groups) > 1 and len(g) == 1 else args.dir, g)

@@ -22,7 +22,6 @@ Rerunning continues: the collection skips the piles on disk and training resumes
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import io
 import os
@@ -32,12 +31,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from scenes.config import DEFAULT_ARCH, OBSERVATION_POINTS
 from taichi_garment.atomic import atomic_write
 
 from .collect import CollectConfig, CollectError, collect, pile_seed
 from .data import DataError
+from .modules import PAPER_HIGH_THRESHOLD
+from .progress import format_auroc
 
-__all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "run", "save_heatmap", "main"]
+__all__ = ["PipelineConfig", "PipelineResult", "SMALL", "PAPER", "check_pipeline_out", "run",
+           "save_heatmap", "main"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +67,8 @@ class PipelineConfig:
 SMALL = PipelineConfig(piles=4, retrievals_per_pile=10, garments=2, resolution=0.04,
                        num_points=1024, epochs=5, batch_size=8, model_size="tiny")
 PAPER = PipelineConfig(piles=2000, retrievals_per_pile=10, garments=None, resolution=None,
-                       num_points=4096, epochs=120, batch_size=128, model_size="paper")
+                       num_points=OBSERVATION_POINTS, epochs=120, batch_size=128,
+                       model_size="paper")
 
 
 @dataclasses.dataclass
@@ -81,18 +85,27 @@ class PipelineResult:
 def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, title: str,
                  view: tuple[float, float] = (30.0, -60.0)) -> None:
     """3-D scatter of ``points`` (N, 3) m coloured by ``scores`` (N,), seen from ``view``
-    (elevation, azimuth in degrees). The colours span the scores' own range, so that a
-    barely trained model's small differences still show; the colour bar gives the values."""
-    # The object API, not pyplot: no global backend switch in the host process.
+    (elevation, azimuth in degrees). The colour scale is fixed to [0, 1], so maps of
+    different models and piles compare; ``title`` should give the scores' actual range
+    (a barely trained model's 0.5686-0.5720 is one colour, not the full colour bar)."""
+    fig = heatmap_figure(points, scores, title, view)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
+
+
+def heatmap_figure(points: np.ndarray, scores: np.ndarray, title: str,
+                   view: tuple[float, float] = (30.0, -60.0)):
+    """The figure of :func:`save_heatmap` (scores on the fixed [0, 1] colour scale). The
+    object API, not pyplot: no global backend switch in the host process."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(7, 6))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
-    lo = float(scores.min())
     sc = ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=scores, cmap="viridis",
-                    vmin=lo, vmax=max(float(scores.max()), lo + 1e-3), s=4, depthshade=False)
+                    vmin=0.0, vmax=1.0, s=4, depthshade=False)
     ax.view_init(elev=view[0], azim=view[1])
     ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title=title)
     # Equal axis scales: the pile's shape, not a stretched one.
@@ -101,18 +114,16 @@ def save_heatmap(path: pathlib.Path, points: np.ndarray, scores: np.ndarray, tit
                          (ax.set_xlim, ax.set_ylim, ax.set_zlim)):
         setter(c - span, c + span)
     fig.colorbar(sc, ax=ax, shrink=0.7, label="predicted retrieval affordance")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    return fig
 
 
-def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int):
+def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int, arch: str = DEFAULT_ARCH):
     """The observation of the first pile after the collected ones that settles."""
     from scenes.env import GarmentPileEnv
     from scenes.pile import PileError
 
     env = GarmentPileEnv(scene, garments=sizes.garments, resolution=sizes.resolution,
-                         arch="cpu", num_points=sizes.num_points)
+                         arch=arch, num_points=sizes.num_points)
     last = None
     for index in range(sizes.piles, sizes.piles + 10):
         s = pile_seed(seed, index)  # index >= piles: never in the training data
@@ -123,8 +134,24 @@ def _fresh_pile(scene: str, sizes: PipelineConfig, seed: int):
     raise CollectError(f"no {scene} pile settled for the heat map: {last}")
 
 
+def check_pipeline_out(out: pathlib.Path) -> None:
+    """Refuse (one :class:`CollectError` line) an output folder that is a file, cannot be
+    written, or holds files that are not an earlier pipeline run's (``data/`` or
+    ``train/``): a rerun continues an earlier run, it must not mix into other files."""
+    from taichi_garment.validation import CliError, check_output_dir
+
+    try:
+        check_output_dir(out, marker="heatmap.npz")
+    except CliError as e:
+        if not (out.is_dir() and ((out / "data").is_dir() or (out / "train").is_dir())):
+            raise CollectError(str(e)) from None
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise CollectError(f"--out {out}: no permission to write there")
+
+
 def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int = 0,
-        workers: int | None = None, progress: bool = True) -> PipelineResult:
+        workers: int | None = None, progress: bool = True,
+        arch: str = DEFAULT_ARCH) -> PipelineResult:
     import torch
 
     import taichi_garment as tg
@@ -140,7 +167,7 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     cfg = CollectConfig(scene=scene, out=str(data), piles=sizes.piles,
                         retrievals_per_pile=sizes.retrievals_per_pile, workers=workers,
                         seed=seed, garments=sizes.garments, resolution=sizes.resolution,
-                        num_points=sizes.num_points, progress=progress)
+                        num_points=sizes.num_points, arch=arch, progress=progress)
     stats = collect(cfg)
     say("      " + stats.summary())
 
@@ -158,18 +185,18 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
     labels = ShardDataset(data / "retrieval", "retrieval", split="all").arrays["label"]
 
     say("[3/3] predicting the affordance map of a fresh pile")
-    tg.ensure_init("cpu")
-    s, obs = _fresh_pile(scene, sizes, seed)
+    tg.ensure_init(arch)
+    s, obs = _fresh_pile(scene, sizes, seed, arch)
     model = result.model.eval()
     with torch.inference_mode():
         scores = model(torch.from_numpy(np.asarray(obs.points, np.float32))[None])[0].numpy()
     heatmap, npz = out / "heatmap.png", out / "heatmap.npz"
-    p_high = float((scores > 0.9).mean())
+    p_high = float((scores > PAPER_HIGH_THRESHOLD).mean())
     cam = get_scene(scene).camera
     # As the scene camera sees it: matplotlib's azimuth is where the eye is, opposite to
     # the camera's viewing yaw.
     save_heatmap(heatmap, obs.points, scores,
-                 f"{scene} pile {s}: A_retrieve in [{scores.min():.2f}, {scores.max():.2f}],"
+                 f"{scene} pile {s}: A_retrieve in [{scores.min():.4f}, {scores.max():.4f}],"
                  f" P_high {p_high:.2f}", view=(cam.pitch_deg, cam.yaw_deg + 180.0))
     atomic_write(npz, lambda f: np.savez(f, points=obs.points, scores=scores,
                                          pile_seed=np.int64(s)))
@@ -180,42 +207,54 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from scenes.cli import (
+        CommandParser,
+        add_arch_argument,
+        add_out_argument,
+        add_scene_argument,
+        add_seed_argument,
+        parse_command_line,
+    )
+    from taichi_garment.validation import int_range
+
     from .checkpoint import CheckpointError
     from .train import TrainError
 
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="python -m affordance.pipeline",
         description="Collect random retrievals, train the retrieval affordance, and draw its "
                     "map over a fresh pile (--small: minutes on a CPU).")
-    p.add_argument("--scene", required=True, help="scene name (washer, sofa, basket)")
+    add_scene_argument(p)
     p.add_argument("--small", action="store_true",
                    help="tiny run: 4 piles x 10 retrievals, 2 garments, tiny network, 5 epochs")
-    p.add_argument("--out", help="output directory (default runs/pipeline-<scene>)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0,
+    add_out_argument(p, help="output folder (default runs/pipeline-<scene>)")
+    add_seed_argument(p, help="run seed >= 0 (default %(default)s)")
+    p.add_argument("--workers", type=int_range(0), default=0,
                    help="collection workers (default 0: every core)")
-    p.add_argument("--piles", type=int, help="override the number of piles")
-    p.add_argument("--epochs", type=int, help="override the training epochs")
+    p.add_argument("--piles", type=int_range(2), help="override the number of piles")
+    p.add_argument("--epochs", type=int_range(1), help="override the training epochs")
+    add_arch_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    a = p.parse_args(argv)
+    a, status = parse_command_line(p, argv)
+    if a is None:
+        return status
     out = pathlib.Path(a.out or f"runs/pipeline-{a.scene}")
     try:
         from scenes.config import get_scene
 
         get_scene(a.scene)  # fail before anything is written
+        check_pipeline_out(out)
         sizes = SMALL if a.small else PAPER
         sizes = dataclasses.replace(sizes, **{k: v for k, v in
                                               (("piles", a.piles), ("epochs", a.epochs))
                                               if v is not None})
-        if a.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {a.workers}")
         r = run(a.scene, out, sizes, seed=a.seed, workers=a.workers or None,
-                progress=not a.no_progress)
+                progress=not a.no_progress, arch=a.arch)
     except (CollectError, DataError, CheckpointError, TrainError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"done: {r.samples} retrieval samples (success ratio {r.success_ratio:.1%}), "
-          f"held-out AUROC {r.val_auroc:.3f}")
+          f"held-out AUROC {format_auroc(r.val_auroc)}")
     print(f"  data:       {r.data}")
     print(f"  checkpoint: {r.checkpoint}")
     print(f"  heat map:   {r.heatmap} (scores in {r.heatmap_data})")

@@ -38,6 +38,7 @@ import dataclasses
 import enum
 import io
 import math
+import os
 import pathlib
 import sys
 import time
@@ -53,8 +54,18 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import DataError, PlaceSource, ShardDataset, Split, cloud_batches, place_sources
+from .data import (
+    DataError,
+    DataSplit,
+    PlaceSource,
+    ShardDataset,
+    check_samples,
+    cloud_batches,
+    place_sources,
+)
 from .modules import (
+    PAPER_CALIBRATION_PRECISION,
+    PAPER_HIGH_THRESHOLD,
     AffordanceModel,
     HighThreshold,
     MarginRule,
@@ -65,6 +76,7 @@ from .modules import (
     config_class,
     high_affordance_ratio,
 )
+from .progress import LOG, Progress, format_auroc, log_to_stderr
 
 __all__ = [
     "Device",
@@ -73,10 +85,11 @@ __all__ = [
     "TrainResult",
     "TrainError",
     "ArrayData",
+    "check_train_inputs",
     "train",
     "train_arrays",
     "fit",
-    "evaluate",
+    "validate",
     "binary_metrics",
     "auroc",
     "label_adaptation",
@@ -132,7 +145,8 @@ class TrainConfig:
     margin: MarginRule = MarginRule()
     paper_threshold: bool = False  # margin labels at the paper's 0.9, not the calibrated one
     random_place_pick: bool = False  # allow pick labels from random-place data
-    calibration_precision: float = 0.9  # the retrieval precision that defines "high"
+    # the retrieval precision that defines "high"
+    calibration_precision: float = PAPER_CALIBRATION_PRECISION
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -195,6 +209,9 @@ class ArrayData:
                                            else ()):
             if np.shape(getattr(self, name)) != (m,):
                 raise ValueError(f"{name} must be ({m},), got {np.shape(getattr(self, name))}")
+        check_samples({"points": self.points, "label": self.labels, "action_index": self.index,
+                       **({} if self.pick_index is None else {"pick_index": self.pick_index})},
+                      "training arrays", labels=(0, 1))
 
 
 class _ArrayDataset(Dataset):
@@ -224,20 +241,16 @@ class _ArrayDataset(Dataset):
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve: the probability that a random positive outscores a random
-    negative (ties count half), from average ranks. NaN when a class is missing."""
+    negative (ties count half), the Mann-Whitney U from average ranks
+    (``scipy.stats.rankdata``). NaN when a class is missing."""
+    from scipy.stats import rankdata
+
     s = np.asarray(scores, dtype=np.float64).ravel()
     y = np.asarray(labels).ravel().astype(bool)
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s), dtype=np.float64)
-    sorted_s = s[order]
-    # Tied scores share the average of the ranks they span.
-    starts = np.flatnonzero(np.r_[True, sorted_s[1:] != sorted_s[:-1]])
-    ends = np.r_[starts[1:], len(s)]
-    avg = (starts + ends + 1) / 2.0  # 1-based ranks starts+1 .. ends
-    ranks[order] = np.repeat(avg, ends - starts)
+    ranks = rankdata(s, method="average")
     return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
@@ -313,7 +326,7 @@ def held_out_scores(model: AffordanceModel, dataset: Dataset, batch_size: int,
     return np.concatenate(scores), np.concatenate(labels), loss_sum
 
 
-def evaluate(model: AffordanceModel, dataset: Dataset, batch_size: int,
+def validate(model: AffordanceModel, dataset: Dataset, batch_size: int,
              device: torch.device | str = "cpu") -> dict[str, float]:
     """Held-out loss and :func:`binary_metrics` (model left in eval mode)."""
     scores, labels, loss_sum = held_out_scores(model, dataset, batch_size,
@@ -425,6 +438,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         model.load_state_dict(loaded.state_dict())
 
     summary = dict(data_summary or {})
+    epochs = Progress(max(1, cfg.epochs - done))  # this session's epochs: total and ETA
     for epoch in range(done + 1, cfg.epochs + 1):
         # Seeds from (seed, epoch): a resumed run draws the same batches and dropout masks
         # as an uninterrupted one, with no RNG state in the checkpoint.
@@ -445,6 +459,12 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         for batch in bar:
             logit, label = _batch_logits(model, batch, device)
             loss = F.binary_cross_entropy_with_logits(logit, label)
+            if not torch.isfinite(loss):
+                # Diverged (or bad inputs got through): stop before the weights are stepped
+                # and before this epoch writes any checkpoint.
+                raise TrainError(f"non-finite loss ({loss.item()}) at epoch {epoch}, step "
+                                 f"{step + 1}: stopped; no checkpoint of this epoch written "
+                                 "(try a lower --lr)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -488,8 +508,10 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         _write_curve(out / "curve.png", history, f"{cfg.module.value} affordance")
         done = epoch
         if cfg.progress:
-            tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f} val {row['val_loss']:.4f}"
-                       f" acc {row['val_accuracy']:.3f} auroc {row['val_auroc']:.3f}")
+            LOG.info(epochs.step(
+                f"epoch {epoch}/{cfg.epochs}: train {row['train_loss']:.4f} val "
+                f"{row['val_loss']:.4f} acc {row['val_accuracy']:.3f} auroc "
+                f"{format_auroc(row['val_auroc'])}"))
     return TrainResult(out, last_path, best_path if best_path.exists() else None, done, step,
                        history, model)
 
@@ -498,6 +520,65 @@ def _threshold_value(calibration: HighThreshold | None) -> float:
     if calibration is None or calibration.threshold is None:
         return float("nan")
     return calibration.threshold
+
+
+# What may change on --resume: how long, where it runs and what it prints.
+_RESUMABLE_CHANGES = ("epochs", "out", "resume", "progress", "device", "init_from")
+
+
+def _check_resume_settings(cfg: TrainConfig, last: pathlib.Path) -> None:
+    """A resumed run continues the same training: refuse other settings (one line)."""
+    try:
+        _, meta = load_checkpoint(last, kind=cfg.module)
+    except CheckpointError as e:
+        raise TrainError(str(e)) from None
+    old = dict(meta.extra.get("train_config") or {})
+    new = cfg.to_dict()
+    for key in ("data", "retrieval_checkpoint"):  # the same file, however it is spelled
+        for d in (old, new):
+            if d.get(key):
+                d[key] = str(pathlib.Path(d[key]).resolve())
+    diff = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in new.items()
+            if k not in _RESUMABLE_CHANGES and k in old and old[k] != v]
+    if diff:
+        raise TrainError(f"--resume with other settings than {last} was trained with "
+                         f"({'; '.join(diff)}): give the same ones, or train into another --out")
+
+
+def check_train_inputs(cfg: TrainConfig, *, online: bool = False) -> None:
+    """Every path of ``cfg`` checked before any data is read or any step taken: the output
+    folder (not a file, writable, a fresh run does not overwrite ``last.pt``, ``--resume``
+    has one), the dataset folder and the checkpoints named. One :class:`TrainError` line."""
+    from taichi_garment.validation import CliError, check_output_dir
+
+    if cfg.data:
+        data = pathlib.Path(cfg.data)
+        if data.is_file():
+            raise DataError(f"--data {data} is a file, not a dataset directory (give the "
+                            "folder that holds manifest.json)")
+        if not data.is_dir():
+            raise DataError(f"--data {data}: no such dataset directory")
+    out = pathlib.Path(cfg.out)
+    try:
+        # A folder of files that are not a training run's (no last.pt) is not ours to fill.
+        check_output_dir(out, marker="online.pt" if online else "last.pt")
+    except CliError as e:
+        raise TrainError(str(e)) from None
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise TrainError(f"--out {out}: no permission to write there")
+    last = out / "last.pt"
+    if online:
+        pass  # the online stage writes online.pt, and replaces it
+    elif cfg.resume and not last.is_file():
+        raise TrainError(f"{last}: nothing to resume (no last.pt)")
+    elif cfg.resume:
+        _check_resume_settings(cfg, last)
+    if not cfg.resume and last.exists():
+        raise TrainError(f"{last} exists: pass --resume to continue, or pick another --out")
+    for flag, path in (("--init-from", cfg.init_from),
+                       ("--retrieval-checkpoint", cfg.retrieval_checkpoint)):
+        if path is not None and not pathlib.Path(path).is_file():
+            raise TrainError(f"{flag} {path}: no such checkpoint file")
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -513,8 +594,8 @@ def train(cfg: TrainConfig) -> TrainResult:
                 "--random-place-pick to label picks by a random place's gain")
     kw = dict(kind=cfg.module, val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene,
               require_labels=cfg.retrieval_checkpoint is None)
-    train_set = ShardDataset(cfg.data, split=Split.TRAIN, **kw)
-    val_set = ShardDataset(cfg.data, split=Split.VAL, **kw) if cfg.val_fraction > 0 else None
+    train_set = ShardDataset(cfg.data, split=DataSplit.TRAIN, **kw)
+    val_set = ShardDataset(cfg.data, split=DataSplit.VAL, **kw) if cfg.val_fraction > 0 else None
     if cfg.retrieval_checkpoint:
         if cfg.module is ModuleKind.RETRIEVAL:
             raise TrainError("--retrieval-checkpoint labels pick/place data, not retrieval data")
@@ -544,58 +625,94 @@ def train_arrays(cfg: TrainConfig, train_data: ArrayData, val_data: ArrayData | 
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from scenes.cli import (
+        CommandParser,
+        add_garments_argument,
+        add_out_argument,
+        add_resolution_argument,
+        add_scene_argument,
+        add_seed_argument,
+        field_default,
+    )
+    from taichi_garment.validation import float_range, int_range, positive_float
+
+    from .online import OnlineConfig
+
+    def default(name: str, cls: type = TrainConfig):
+        return field_default(cls, name)
+
+    p = CommandParser(
         prog="python -m affordance.train",
         description="Train a GarmentPile affordance module (BCE on executed outcomes).")
     p.add_argument("--module", required=True, choices=[k.value for k in ModuleKind])
     p.add_argument("--data", required=True, help="dataset directory (see affordance.data)")
-    p.add_argument("--scene", help="train on this scene only")
-    p.add_argument("--epochs", type=int, help="total epochs (default 120 retrieval, 80 pick/place)")
-    p.add_argument("--batch-size", type=int, help="default 128 (place 64)")
-    p.add_argument("--out", default="runs/affordance", help="output dir (default %(default)s)")
+    add_scene_argument(p, required=False, help="train on this scene only (default: all)")
+    p.add_argument("--epochs", type=int_range(1),
+                   help="total epochs (default 120 retrieval, 80 pick/place)")
+    p.add_argument("--batch-size", type=int_range(1), help="default 128 (place 64)")
+    add_out_argument(p, default=default("out"), help="output folder")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", choices=[d.value for d in Device])
-    p.add_argument("--lr", type=float, default=8e-4)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--val-fraction", type=float, default=0.1,
+    add_seed_argument(p, default=default("seed"),
+                      help="seed of the initial weights, batches and the pile split "
+                           "(default %(default)s)")
+    p.add_argument("--device", default=default("device").value,
+                   choices=[d.value for d in Device])
+    p.add_argument("--lr", type=positive_float(""), default=default("lr"),
+                   help="Adam learning rate (default %(default)s)")
+    p.add_argument("--weight-decay", type=float_range(0.0, 1.0, ""),
+                   default=default("weight_decay"), help="default %(default)s")
+    p.add_argument("--val-fraction", type=float_range(0.0, 0.99, ""),
+                   default=default("val_fraction"),
                    help="fraction of piles held out (default %(default)s)")
-    p.add_argument("--model-size", default="paper", choices=[m.value for m in ModelSize])
+    p.add_argument("--model-size", default=default("model_size").value,
+                   choices=[m.value for m in ModelSize])
     p.add_argument("--init-from", help="start from this checkpoint's weights")
     p.add_argument("--retrieval-checkpoint",
                    help="label pick/place data by the margin rule with this retrieval model")
     p.add_argument("--paper-threshold", action="store_true",
-                   help="margin labels at the paper's fixed P_high threshold 0.9 instead of "
-                        "the retrieval checkpoint's calibrated one")
+                   help=f"margin labels at the paper's fixed P_high threshold "
+                        f"{PAPER_HIGH_THRESHOLD} instead of the retrieval checkpoint's "
+                        "calibrated one")
     p.add_argument("--random-place-pick", action="store_true",
                    help="allow training the pick module on random-place data (not the "
                         "paper's pick label)")
-    p.add_argument("--threads", type=int, default=0,
+    p.add_argument("--threads", type=int_range(0), default=0,
                    help="torch CPU threads (0: torch's default; 1 is faster on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("online stage (retrieval; needs --scene and --init-from)")
     g.add_argument("--online", action="store_true",
                    help="run the policy in the simulator and train on failures + offline data")
-    g.add_argument("--online-rounds", type=int, default=5)
-    g.add_argument("--online-episodes", type=int, default=4, help="episodes per round")
-    g.add_argument("--online-steps", type=int, default=50, help="optimiser steps per round")
-    g.add_argument("--garments", type=int, default=None, help="garments per online pile")
-    g.add_argument("--resolution", type=float, default=None, help="garment edge length (m)")
+    g.add_argument("--online-rounds", type=int_range(1),
+                   default=default("rounds", OnlineConfig))
+    g.add_argument("--online-episodes", type=int_range(1),
+                   default=default("episodes_per_round", OnlineConfig),
+                   help="episodes per round (default %(default)s)")
+    g.add_argument("--online-steps", type=int_range(1),
+                   default=default("steps_per_round", OnlineConfig),
+                   help="optimiser steps per round (default %(default)s)")
+    add_garments_argument(g)
+    add_resolution_argument(g)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
+    from scenes.cli import parse_command_line
+
+    a, status = parse_command_line(_parser(), argv)
+    if a is None:
+        return status
     if a.threads > 0:
         torch.set_num_threads(a.threads)
+    log_to_stderr()
     try:
         cfg = TrainConfig(
-            module=a.module, data=a.data, out=a.out, scene=a.scene, epochs=a.epochs,
+            module=a.module, data=a.data, out=str(a.out), scene=a.scene, epochs=a.epochs,
             batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay,
             val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
             model_size=a.model_size, init_from=a.init_from,
             retrieval_checkpoint=a.retrieval_checkpoint, paper_threshold=a.paper_threshold,
             random_place_pick=a.random_place_pick, progress=not a.no_progress)
+        check_train_inputs(cfg, online=a.online)  # before any data is read or any step taken
         if a.online:
             return _main_online(a, cfg)
         result = train(cfg)
@@ -617,9 +734,9 @@ def _main_online(a, cfg: TrainConfig) -> int:
     online = OnlineConfig(scene=a.scene, rounds=a.online_rounds,
                           episodes_per_round=a.online_episodes, steps_per_round=a.online_steps,
                           garments=a.garments, resolution=a.resolution, seed=a.seed)
-    offline = ShardDataset(cfg.data, kind=cfg.module, split=Split.TRAIN,
+    offline = ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.TRAIN,
                            val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
-    held_out = (ShardDataset(cfg.data, kind=cfg.module, split=Split.VAL,
+    held_out = (ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.VAL,
                              val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
                 if cfg.val_fraction > 0 else None)
     result = online_train(cfg.init_from, offline, online, cfg.out, lr=cfg.lr,

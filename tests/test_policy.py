@@ -17,7 +17,7 @@ from affordance.evaluate import (
     EVAL_SEED_BASE,
     EvalConfig,
     EvalError,
-    Split,
+    EvalSplit,
     eval_pile_seed,
     evaluate,
     find_checkpoints,
@@ -264,14 +264,16 @@ def test_p_high_uses_the_calibrated_threshold_unless_the_papers_is_asked_for():
 
 def test_pile_seeds_are_disjoint_from_training_and_each_other():
     held = {eval_pile_seed(s, i) for s in (0, 7) for i in range(1000)}
-    novel = {eval_pile_seed(s, i, Split.NOVEL_SHAPES) for s in (0, 7) for i in range(1000)}
+    novel = {eval_pile_seed(s, i, EvalSplit.NOVEL_SHAPES) for s in (0, 7) for i in range(1000)}
     assert min(held) >= EVAL_SEED_BASE and not held & novel
     assert max(novel) < 3 * EVAL_SEED_BASE
     with pytest.raises(EvalError):
         eval_pile_seed(1000, 0)
     cfg = EvalConfig(scenes=("all",), policies=("random",), held_out_category="Scarf")
-    assert cfg.scenes == ("washer", "sofa", "basket")
-    assert cfg.env_categories == ("scarf",) and cfg.split is Split.HELD_OUT_CATEGORY
+    from scenes.config import scene_names
+
+    assert cfg.scenes == scene_names() == ("basket", "sofa", "washer")  # the registry's
+    assert cfg.env_categories == ("scarf",) and cfg.split is EvalSplit.HELD_OUT_CATEGORY
     with pytest.raises(EvalError, match="valid"):
         EvalConfig(policies=("nope",))
 
@@ -295,8 +297,10 @@ def test_missing_checkpoints_one_line(tmp_path, capsys):
         (tmp_path / "sofa" / "offline" / f"{name}.pt").write_bytes(b"")
     found = find_checkpoints(tmp_path, ("sofa",), ("full", "no-place"), Stage.OFFLINE)
     assert {stage for _, stage, _ in found} == {Stage.OFFLINE} and len(found) == 3
-    with pytest.raises(SystemExit):  # argparse: one usage line, exit 2
-        main(["--scene", "sofa", "--policy", "full", "--stage", "later"])
+    capsys.readouterr()
+    assert main(["--scene", "sofa", "--policy", "full", "--stage", "later"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--stage: invalid choice: 'later'" in err
 
 
 def test_summary_counts_retrievals():
@@ -429,7 +433,7 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
         for k in kinds:
             m = models[k]
             save_checkpoint(tmp_path / "ck" / "sofa" / stage / k.value / "best.pt", m,
-                            m.config, 0, 0)
+                            m.config, step=0, epoch=0)
     args = ["--scene", "sofa", "--policy", "no-pick", "where2act", "--episodes", "1",
             "--seed", "3", "--checkpoints", str(tmp_path / "ck"), "--garments", "2",
             "--resolution", "0.04", "--categories", *SMALL, "--num-points", "1024",
@@ -465,4 +469,5 @@ def test_unbuildable_pile_is_replaced_by_the_next_seed(ti_cpu, tmp_path, monkeyp
     used = {e["pile_seed"] for r in report.results["sofa"].values() for e in r["episodes"]}
     assert used == {eval_pile_seed(cfg.seed, 1)}  # the next seed, for both policies
     assert report.to_dict()["seeds"]["skipped"]["sofa"][0]["pile_seed"] == bad
-    assert "replaced by the next ones" in write_report(report, tmp_path)["markdown"].read_text()
+    md = write_report(report, tmp_path)["markdown"].read_text()
+    assert "replaced by the next ones" in md and str(bad) not in md  # counted, not named
