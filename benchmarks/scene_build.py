@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     import taichi_garment as tg
     from scenes.build import write_outputs
     from scenes.config import get_scene
-    from scenes.observe import observe, render_scene
+    from scenes.observe import observation_cloud, render_scene
     from scenes.pile import build_pile
 
     arch = tg.init(args.arch)
@@ -44,10 +44,10 @@ def main(argv=None) -> int:
         written = time.perf_counter()
         camera = cfg.camera.camera()
         x = pile.positions()
-        observe(render_scene(camera, pile.fixture, pile.model, x))  # warm up
+        observation_cloud(render_scene(camera, pile.fixture, pile.model, x))  # warm up
         t0 = time.perf_counter()
         for _ in range(args.renders):
-            observe(render_scene(camera, pile.fixture, pile.model, x))
+            observation_cloud(render_scene(camera, pile.fixture, pile.model, x))
         render_s = (time.perf_counter() - t0) / args.renders
         rows.append(dict(
             scene=name, arch=arch.value, garments=pile.num_garments,

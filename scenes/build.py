@@ -131,7 +131,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0, s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from scenes.observe import observe, render_scene
+    from scenes.observe import observation_cloud, render_scene
     from taichi_garment.diagnostics import model_crossings
     from taichi_garment.viz import garment_colors, save_png, shade
 
@@ -141,7 +141,7 @@ def write_outputs(pile, out: Path, *, usda: bool = False, max_frames: int = 0, s
     model = pile.model
     x = pile.positions()
     render = render_scene(camera, pile.fixture, model, x)
-    cloud = observe(render, seed=pile.seed)
+    cloud = observation_cloud(render, seed=pile.seed)
     colors = garment_colors(pile.num_garments)
 
     # USD: fixture, garments with their motion, camera, the observation.

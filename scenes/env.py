@@ -19,9 +19,9 @@ import time
 import numpy as np
 
 import taichi_garment as tg
-from scenes.config import Approach, SceneConfig, get_scene
+from scenes.config import OBSERVATION_POINTS, Approach, SceneConfig, get_scene
 from scenes.judge import ActionKind, Judge, OutcomeReason, particle_areas, support_relation
-from scenes.observe import NUM_POINTS, observe, render_scene
+from scenes.observe import observation_cloud, render_scene
 from scenes.pile import FRAME_DT, Pile, build_pile
 from taichi_garment.camera import Camera, DepthNoise
 from taichi_garment.garments import GarmentCategory
@@ -114,7 +114,7 @@ class GarmentPileEnv:
         resolution: float | None = None,
         categories=None,
         arch: str = "auto",
-        num_points: int = NUM_POINTS,
+        num_points: int = OBSERVATION_POINTS,
         step_budget: int = 12,
         noise: DepthNoise | None = None,
     ):
@@ -201,7 +201,7 @@ class GarmentPileEnv:
             pile.control.garment_enabled,
             noise=self.noise,
         )
-        cloud = observe(render, n=self.num_points, seed=seed)
+        cloud = observation_cloud(render, n=self.num_points, seed=seed)
         return Observation(
             points=cloud.points,
             garment_ids=cloud.garment_ids,

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from scenes.config import OBSERVATION_POINTS
 from taichi_garment.camera import FIXTURE_LABEL, DepthNoise, RenderResult, render_depth
 from taichi_garment.pointcloud import PointCloud, observe_point_cloud
-
-NUM_POINTS = 4096
 
 
 def scene_mesh(
@@ -49,6 +48,8 @@ def render_scene(
     return render_depth(camera, v, f, labels, noise=noise)
 
 
-def observe(render: RenderResult, n: int = NUM_POINTS, seed: int = 0) -> PointCloud:
+def observation_cloud(
+    render: RenderResult, n: int = OBSERVATION_POINTS, seed: int = 0
+) -> PointCloud:
     """Garment points only, FPS-downsampled to ``n`` (padded by repetition if fewer)."""
     return observe_point_cloud(render, n=n, seed=seed, allow_empty=True)

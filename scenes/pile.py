@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 import taichi_garment as tg
-from scenes.config import SceneConfig
+from scenes.config import GARMENT_COUNT_RANGE, SceneConfig
 from scenes.fixtures import Fixture, build_fixture, washer_loading
 from taichi_garment.colliders import ColliderSet
 from taichi_garment.garments import default_resolution, make_garment, material_for
@@ -284,8 +284,9 @@ def build_pile(
             for the final settle); a redrawn attempt starts again at 0. Default: the
             callback of an enclosing :func:`reporting_to` (none: silent).
     """
-    if num_garments is not None and not 1 <= num_garments <= 9:
-        raise ValueError(f"num_garments must be in [1, 9], got {num_garments}")
+    lo, hi = GARMENT_COUNT_RANGE
+    if num_garments is not None and not lo <= num_garments <= hi:
+        raise ValueError(f"num_garments must be in [{lo}, {hi}], got {num_garments}")
     tg.ensure_init()
     progress = progress or _PROGRESS.get()
     start = time.perf_counter()

@@ -95,11 +95,11 @@ def test_same_seed_same_pile(piles, ti_cpu):
 
 
 def test_observation_ids_match_visible_garments(piles):
-    from scenes.observe import observe, render_scene
+    from scenes.observe import observation_cloud, render_scene
 
     pile = piles["sofa"]
     render = render_scene(pile.config.camera.camera(), pile.fixture, pile.model, pile.positions())
-    cloud = observe(render, n=1024)
+    cloud = observation_cloud(render, n=1024)
     assert cloud.points.shape == (1024, 3) and cloud.garment_ids.shape == (1024,)
     assert set(np.unique(cloud.garment_ids)) <= set(range(pile.num_garments))
     x = pile.positions()
@@ -111,13 +111,13 @@ def test_observation_ids_match_visible_garments(piles):
 
 
 def test_washer_camera_sees_garments_through_the_door(piles):
-    from scenes.observe import observe, render_scene
+    from scenes.observe import observation_cloud, render_scene
 
     pile = piles["washer"]
     render = render_scene(pile.config.camera.camera(), pile.fixture, pile.model, pile.positions())
     assert (render.labels >= 0).sum() > 200  # garments visible
     assert (render.labels == -2).sum() > (render.labels >= 0).sum()  # the cabinet occludes
-    cloud = observe(render)
+    cloud = observation_cloud(render)
     assert cloud.points.shape == (4096, 3)
 
 
