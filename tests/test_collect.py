@@ -1,7 +1,8 @@
 """Data collection: per-pile seeding, parallel workers, resume after a kill, Ray backend.
 
 The simulator tests use 2-garment washer piles at a coarse 4 cm resolution, 512-point
-clouds and 2 retrievals + 1 pick-and-place per pile, so a pile takes seconds."""
+clouds and 1 retrieval (plus one more from the smaller pile after a success: the snapshot
+chain) + 1 pick-and-place per pile, so a pile takes seconds."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from affordance.data import (
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SMALL = dict(scene="washer", piles=3, retrievals_per_pile=2, pick_place_per_pile=1, seed=7,
+SMALL = dict(scene="washer", piles=3, retrievals_per_pile=1, pick_place_per_pile=1, seed=7,
              garments=2, resolution=0.04, num_points=512, progress=False)
 R, Q = SMALL["retrievals_per_pile"], SMALL["pick_place_per_pile"]
 
