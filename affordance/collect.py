@@ -348,8 +348,10 @@ _ENVS: dict[tuple, Any] = {}  # one env per settings, per worker process
 
 def _init_runtime(arch: str, threads: int | None) -> None:
     import taichi_garment as tg
+    from taichi_garment.progress import note_first_compile
 
     tg.ensure_init(arch, num_threads=threads)
+    note_first_compile()  # each worker that finds no compiled kernel says so
 
 
 def _init_pool_worker(arch: str, threads: int | None) -> None:

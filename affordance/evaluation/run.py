@@ -6,6 +6,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from taichi_garment.progress import COMPILE_NOTE, kernels_cached
+
 from ..policy import AffordancePolicy, EnvAware
 from ..progress import Progress
 from .checkpoints import PolicyFactory, checkpoint_factory
@@ -49,7 +51,9 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     # One unit per (scene, episode, policy): the report line of each carries total and ETA.
     tracker = Progress(len(config.scenes) * config.episodes * len(config.policies))
     for scene in config.scenes:
-        env = _make_env(config, scene)
+        env = _make_env(config, scene)  # starts Taichi
+        if progress is not None and not kernels_cached():
+            progress(COMPILE_NOTE)
         policies = {name: factory(scene, name, policy_rng(config.seed, scene, 0))
                     for name in config.policies}
         for p in policies.values():
