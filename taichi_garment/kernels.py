@@ -42,7 +42,6 @@ IVec2Arr = ti.types.ndarray(dtype=ti.math.ivec2, ndim=1)
 FArr = ti.types.ndarray(dtype=ti.f32, ndim=1)
 IArr = ti.types.ndarray(dtype=ti.i32, ndim=1)
 IArr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
-FArr2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
 
 
@@ -140,11 +139,11 @@ def _project_spring(
 @ti.func
 def _gather_contact(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_dist: ti.template(), nbr_count: ti.template(),
+    nbr: ti.template(), nbr_count: ti.template(),
 ):
     """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
-    the number of contacts; a pair's contact distance is ``nbr_dist`` (see
-    :func:`_pair_distance`), its friction coefficients the geometric means."""
+    the number of contacts; a pair's contact distance is :func:`_pair_distance`, its
+    friction coefficients the geometric means."""
     dx = vec3(0.0)
     count = 0
     wi = w[i]
@@ -153,11 +152,12 @@ def _gather_contact(
         xi = x[i]
         step_i = xi - x_prev[i]
         pi = props[i]
+        ri = pi[PROP_RADIUS]
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             d = xi - x[j]
             dist2 = d.dot(d)
-            rest = nbr_dist[i, k]
+            rest = _pair_distance(ri, props[j][PROP_RADIUS])
             if dist2 < rest * rest and dist2 > 1e-18:
                 dist = ti.sqrt(dist2)
                 n = d * (1.0 / dist)
@@ -366,14 +366,15 @@ def _find_partners(
 ):
     """Fill nbr[i] with the partners of enabled particle i; returns their count.
 
-    Scans the rows of cells (along x) within 2 max(r_i, ``max_radius``) + ``margin`` m of x_i,
+    Scans the rows of cells (along x) within the largest contact distance of i
+    (:func:`_pair_distance` with ``max_radius``) + ``margin`` m of x_i,
     each only over the cells its part of the query sphere crosses."""
     inv_cell = 1.0 / cell
     xi = x[i]
     ri = radius[i]
     gi = garment[i]
     ci = _cell_of(xi, inv_cell)
-    search = 2.0 * ti.max(ri, max_radius) + margin
+    search = _pair_distance(ri, max_radius) + margin
     span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
     count = 0
     for dz in range(-span, span + 1):
@@ -436,7 +437,6 @@ def build_neighbors(
     bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     nbr: IArr2,
-    nbr_dist: FArr2,
     nbr_count: IArr,
     longest: IArr,
     spread: IArr,
@@ -448,11 +448,11 @@ def build_neighbors(
 ):
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
     that may collide with it and lies within 2 max(r_i, r_j) + ``margin`` m, in rows of
-    ``nbr`` (N, K), with the pair's contact distance (m) in ``nbr_dist`` (N, K);
-    ``longest`` (1,) gets the longest list found: if it exceeds K the lists are incomplete
-    and the solver builds again with longer rows. Records x_build = x (N,3) m and the
-    boxes of enabled positions per block of particles (see ``spread`` at the top of this
-    module) in ``boxes`` (4, B) for the validity check of :func:`lists_excess`.
+    ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
+    lists are incomplete and the solver builds again with longer rows. Records x_build =
+    x (N,3) m and the boxes of enabled positions per block of particles (see ``spread`` at
+    the top of this module) in ``boxes`` (4, B) for the validity check of
+    :func:`lists_excess`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
@@ -474,9 +474,6 @@ def build_neighbors(
             ti.atomic_max(longest[0], count)
             if count <= nbr.shape[1]:
                 count = _sort_row(i, count, nbr)
-                for k in range(count):
-                    j = nbr[i, k]
-                    nbr_dist[i, k] = _pair_distance(radius[i], radius[j])
         nbr_count[i] = ti.min(count, nbr.shape[1])
     _measure_positions(x, enabled, spread, spread_starts, boxes)
 
@@ -655,12 +652,11 @@ def _finish_particle(
 @ti.func
 def _contact_pass(
     x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
-    props: ti.template(), nbr: ti.template(), nbr_dist: ti.template(),
-    nbr_count: ti.template(), relaxation,
+    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), relaxation,
 ):
     """Averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase."""
     for i in x:
-        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_dist, nbr_count)
+        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count)
         dx[i] = corr * (relaxation / ti.max(count, 1))
 
 
@@ -687,7 +683,6 @@ def substep_colored(
     params: Vec3Arr,
     color_offsets: IArr,
     nbr: IArr2,
-    nbr_dist: FArr2,
     nbr_count: IArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
@@ -730,7 +725,7 @@ def substep_colored(
         for i in x:
             _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_dist, nbr_count, relaxation)
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
                          ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
@@ -739,10 +734,10 @@ def substep_colored(
 @ti.func
 def _contact_correction(
     i, x_seen: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_dist: ti.template(), nbr_count: ti.template(), relaxation,
+    nbr: ti.template(), nbr_count: ti.template(), relaxation,
 ):
     """Averaged Jacobi contact correction (m) of particle i against positions ``x_seen``."""
-    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_dist, nbr_count)
+    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count)
     return corr * (relaxation / ti.max(count, 1))
 
 
@@ -768,7 +763,6 @@ def substep_partitioned(
     params: Vec3Arr,
     blocks: IVec2Arr,
     nbr: IArr2,
-    nbr_dist: FArr2,
     nbr_count: IArr,
     x_build: Vec3Arr,
     spread: IArr,
@@ -823,7 +817,7 @@ def substep_partitioned(
                              handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
                     x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr,
-                                                      nbr_dist, nbr_count, relaxation)
+                                                      nbr_count, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
             for i in range(blocks[b][0], blocks[b + 1][0]):
@@ -847,8 +841,7 @@ def substep_partitioned(
                 i = spread[k]
                 corr = vec3(0.0)
                 if ti.static(contact_from < iterations):
-                    corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_dist,
-                                               nbr_count,
+                    corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
                                                relaxation)
                 _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
                                  w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,

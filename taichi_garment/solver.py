@@ -179,7 +179,6 @@ class Solver:
         self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
-        self._nbr_dist = ti.ndarray(ti.f32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         self._longest = ti.ndarray(ti.i32, shape=1)
         spread, spread_starts = spread_blocks(model.data)
@@ -187,7 +186,7 @@ class Solver:
         self._spread_starts = _ndarray(spread_starts, ti.i32)
         self._boxes = ti.ndarray(ti.math.vec3, shape=(4, spread_starts.shape[0] - 1))
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
-        # Query spheres reach r_i + max radius + margin <= one cell (a little less, so
+        # Query spheres reach 2 max radius + margin <= one cell (a little less, so
         # rounding never adds a row of cells to the scan; finer cells cost more per row
         # than they save in candidates).
         reach = 2.0 * model.max_contact_radius + self.config.contact_margin
@@ -278,7 +277,7 @@ class Solver:
                     self._dx, self._lam, self._props, control.enabled_d, control.attach_d,
                     control.attach_offset_d, control.handle_d, tether,
                     control.tether_length_d, self._pairs, self._params,
-                    self._blocks, self._nbr, self._nbr_dist, self._nbr_count, self._x_build,
+                    self._blocks, self._nbr, self._nbr_count, self._x_build,
                     self._spread, self._spread_starts, self._boxes,
                     *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
                     cfg.contact_relaxation, cfg.contact_margin, contact,
@@ -290,8 +289,7 @@ class Solver:
                     control.enabled_d, control.attach_d, control.attach_offset_d,
                     control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
                     model.spring_params_d, model.color_offsets_d,
-                    self._nbr, self._nbr_dist, self._nbr_count, *colliders.args,
-                    colliders.num_colliders,
+                    self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
                     alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
                 )  # fmt: skip
         self.step_count += 1
@@ -306,8 +304,7 @@ class Solver:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-                self._bucket_items, self._bucket_points, self._nbr, self._nbr_dist,
-                self._nbr_count,
+                self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
                 self._longest, self._spread, self._spread_starts, self._boxes, self._cell,
                 self.config.contact_margin,
                 m.max_contact_radius,
@@ -316,9 +313,7 @@ class Solver:
             self.stats.longest_list = max(self.stats.longest_list, longest)
             if longest <= self._nbr.shape[1]:
                 break
-            rows = (m.num_particles, _grown(longest))
-            self._nbr = ti.ndarray(ti.i32, shape=rows)
-            self._nbr_dist = ti.ndarray(ti.f32, shape=rows)
+            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
             self.stats.regrowths += 1
         self.stats.builds += 1
 
@@ -401,7 +396,7 @@ def _grown(needed: int) -> int:
 #: how far two particles may have closed in by the spread of their blocks' displacements,
 #: so blocks are compact patches of one garment: a swinging or unfolding garment moves
 #: each patch nearly rigidly. In mesh order (outline first) a block of 256 spanned a whole
-#: garment, and a retrieval rebuilt the lists ~18 times a frame.
+#: garment: a sofa retrieval rebuilt the lists 11.8 times a frame, 8.4 with patches.
 SPREAD_BLOCK_PARTICLES = 64
 
 
