@@ -44,7 +44,7 @@ def a_file(tmp_path):
 @pytest.fixture
 def no_work(monkeypatch):
     """Any simulation or training reached would be a bug: make it loud, not slow."""
-    import affordance.collect as C
+    import affordance.collect_job as CJ
     import affordance.train as T
     import taichi_garment
 
@@ -53,7 +53,7 @@ def no_work(monkeypatch):
 
     monkeypatch.setattr(taichi_garment, "init", boom)
     monkeypatch.setattr(taichi_garment, "ensure_init", boom)
-    monkeypatch.setattr(C, "collect_pile", boom)
+    monkeypatch.setattr(CJ, "collect_pile", boom)
     monkeypatch.setattr(T, "fit", boom)
 
 

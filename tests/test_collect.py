@@ -19,6 +19,9 @@ import numpy as np
 import pytest
 
 from affordance import collect as C
+from affordance import collect_backends as CB
+from affordance import collect_job as CJ
+from affordance import collect_sink as CS
 from affordance.data import (
     AdaptationSample,
     RetrievalSample,
@@ -57,7 +60,7 @@ def _piles(root: pathlib.Path, kind: SampleKind) -> list[int]:
 
 
 def _skipped(root: pathlib.Path) -> set[int]:
-    p = root / C.SKIPPED
+    p = root / CS.SKIPPED
     return {d["pile_seed"] for d in json.loads(p.read_text())["piles"]} if p.exists() else set()
 
 
@@ -92,19 +95,19 @@ def test_action_sampling_is_seeded_by_the_pile_and_skips_padding():
     rng = np.random.default_rng(0)
     pts = rng.random((50, 3)).astype(np.float32)
     padded = np.concatenate([pts, pts[:14]])  # a padded observation repeats points
-    a = C.sample_retrieval_indices(padded, 50, C.action_rng(11, SampleKind.RETRIEVAL))
-    b = C.sample_retrieval_indices(padded, 50, C.action_rng(11, SampleKind.RETRIEVAL))
+    a = CJ.sample_retrieval_indices(padded, 50, CJ.action_rng(11, SampleKind.RETRIEVAL))
+    b = CJ.sample_retrieval_indices(padded, 50, CJ.action_rng(11, SampleKind.RETRIEVAL))
     assert (a == b).all()
     assert sorted(a.tolist()) == list(range(50))  # each distinct point once, no repeat
-    c = C.sample_retrieval_indices(padded, 5, C.action_rng(12, SampleKind.RETRIEVAL))
+    c = CJ.sample_retrieval_indices(padded, 5, CJ.action_rng(12, SampleKind.RETRIEVAL))
     assert not (c == a[:5]).all()
-    pairs = C.sample_pick_place_indices(padded, 200, C.action_rng(11, SampleKind.ADAPTATION))
+    pairs = CJ.sample_pick_place_indices(padded, 200, CJ.action_rng(11, SampleKind.ADAPTATION))
     assert pairs.shape == (200, 2) and (pairs[:, 0] != pairs[:, 1]).all() and pairs.max() < 50
     assert len(np.unique(pairs[:, 1])) > 40  # the place is spread over the cloud
     # Padding changes nothing: the draws depend on the distinct points only.
-    assert (C.sample_pick_place_indices(pts, 200, C.action_rng(11, SampleKind.ADAPTATION))
+    assert (CJ.sample_pick_place_indices(pts, 200, CJ.action_rng(11, SampleKind.ADAPTATION))
             == pairs).all()
-    assert len(C.sample_pick_place_indices(pts[:1], 3, np.random.default_rng(0))) == 0
+    assert len(CJ.sample_pick_place_indices(pts[:1], 3, np.random.default_rng(0))) == 0
 
 
 def test_config_validation_and_cli_errors(tmp_path, capsys):
@@ -126,7 +129,7 @@ def test_config_validation_and_cli_errors(tmp_path, capsys):
 def test_ray_backend_without_ray_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(C.CollectError, match=r'pip install "taichi-garment\[ray\]"'):
-        C._ray_init(None)
+        CB.ray_init(None)
 
 
 def test_pipeline_heatmap_png(tmp_path):
@@ -154,24 +157,24 @@ def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
     s0, s1 = C.pile_seed(7, 0), C.pile_seed(7, 1)
     # Pile 0 fully on disk; pile 1's retrieval shard written, its adaptation one not (a
     # crash between the two writes).
-    sink = C._Sink(cfg)
+    sink = CS.Sink(cfg)
     sink.writers[SampleKind.RETRIEVAL].extend([_fake(SampleKind.RETRIEVAL, s) for s in (s0, s1)])
     sink.writers[SampleKind.ADAPTATION].add(_fake(SampleKind.ADAPTATION, s0))
     sink.close()
-    todo = C.plan(cfg, C._Sink(cfg))
+    todo = C.plan(cfg, CS.Sink(cfg))
     jobs = todo.jobs
     assert todo.already == 1 and todo.rejected == []
     assert [(j.index, j.retrievals, j.pick_places) for j in jobs] == [(1, 0, Q), (2, R, Q)]
     # A pile that gave no samples is recorded, so it is not redone either: the next seed of
     # the stream takes its place (--piles counts accepted piles).
-    C._Sink(cfg).write(C.PileResult(jobs[1], [], [], {}, {}, skipped="pile: spilled"))
-    todo = C.plan(cfg, C._Sink(cfg))
+    CS.Sink(cfg).write(C.PileResult(jobs[1], [], [], {}, {}, skipped="pile: spilled"))
+    todo = C.plan(cfg, CS.Sink(cfg))
     assert todo.already == 1 and [j.index for j in todo.jobs] == [1, 3]
     assert todo.rejected == [C.pile_seed(7, 2)] and not todo.exhausted
     with pytest.raises(C.CollectError, match="other settings"):
-        C._Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
+        CS.Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
     with pytest.raises(C.CollectError, match="other settings"):
-        C._Sink(_cfg(tmp_path, num_points=16, chain=False))
+        CS.Sink(_cfg(tmp_path, num_points=16, chain=False))
 
 
 def test_pick_pass_config(tmp_path):
@@ -242,17 +245,17 @@ class ChainEnv:
 def test_retrievals_continue_on_the_smaller_pile(monkeypatch):
     # R = 4 random retrievals per pile size: each level has points of the top garment
     # among them, so the chain goes 3 -> 2 -> 1 garments; without it, the full pile only.
-    monkeypatch.setattr(C, "_env_for", lambda job: ChainEnv())
-    job = C.PileJob(**SOFA_JOB, retrievals=4, pick_places=0)
-    res = C.collect_pile(job)
+    monkeypatch.setattr(CJ, "_env_for", lambda job: ChainEnv())
+    job = CJ.PileJob(**SOFA_JOB, retrievals=4, pick_places=0)
+    res = CJ.collect_pile(job)
     assert res.levels == {3: 4, 2: 4, 1: 4}
     visible = [len(set(s.garment_ids.tolist())) for s in res.retrieval]
     assert visible == [3] * 4 + [2] * 4 + [1] * 4
     # Every label is the outcome on its own level's pile.
     for s in res.retrieval:
         assert s.label == int(s.action_point[2] >= 0.2 * s.garment_ids.max())
-    assert C.collect_pile(job).retrieval[5].action_index == res.retrieval[5].action_index
-    flat = C.collect_pile(dataclasses.replace(job, chain=False))
+    assert CJ.collect_pile(job).retrieval[5].action_index == res.retrieval[5].action_index
+    flat = CJ.collect_pile(dataclasses.replace(job, chain=False))
     assert flat.levels == {3: 4}
 
 
@@ -265,8 +268,8 @@ def test_pick_pass_places_at_the_place_modules_argmax(ti_cpu, tmp_path):
     torch.manual_seed(0)
     model = build_model(ModuleKind.PLACE, config_class(ModuleKind.PLACE).tiny())
     path = save_checkpoint(tmp_path / "place.pt", model, model.config, step=0, epoch=0)
-    res = C.collect_pile(C.PileJob(**SOFA_JOB, retrievals=0, pick_places=2,
-                                   place_checkpoint=str(path)))
+    res = CJ.collect_pile(CJ.PileJob(**SOFA_JOB, retrievals=0, pick_places=2,
+                                     place_checkpoint=str(path)))
     assert len(res.adaptation) == 2
     for s in res.adaptation:
         with torch.no_grad():

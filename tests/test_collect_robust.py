@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from affordance import collect as C
+from affordance import collect_job as CJ
+from affordance import collect_sink as CS
 from affordance import data as D
 from affordance.data import RetrievalSample
 
@@ -45,7 +47,7 @@ def fake_piles(monkeypatch):
             res.retrieval = _samples(job, job.retrievals)
         return res
 
-    monkeypatch.setattr(C, "collect_pile", fake)
+    monkeypatch.setattr(CJ, "collect_pile", fake)
     return behaviour, calls
 
 
@@ -60,7 +62,7 @@ def test_a_failing_task_is_retried_and_recorded(tmp_path, fake_piles):
     stats = C.collect(_cfg(tmp_path / "run"))
     assert calls.count(1) == 2 and stats.failed_tries == 1
     assert _accepted(tmp_path / "run") == sorted(C.pile_seed(7, i) for i in range(3))
-    record = json.loads((tmp_path / "run" / C.SKIPPED).read_text())
+    record = json.loads((tmp_path / "run" / CS.SKIPPED).read_text())
     assert record["failures"] == [{"scene": "washer", "pile_seed": C.pile_seed(7, 1),
                                    "failures": ["RuntimeError: solver fault in pile 1"]}]
 
@@ -73,7 +75,7 @@ def test_piles_counts_accepted_piles_and_replaces_rejected_ones(tmp_path, fake_p
     # 0 rejected, 2 failed every try: both replaced by the next seeds of the stream.
     assert _accepted(out) == sorted(C.pile_seed(7, i) for i in (1, 3, 4))
     assert stats.rejected_seeds == [C.pile_seed(7, 0), C.pile_seed(7, 2)]
-    assert calls.count(2) == C.PILE_TRIES and not stats.exhausted
+    assert calls.count(2) == CJ.PILE_TRIES and not stats.exhausted
     assert "2 rejected pile(s) in all, replaced by later seeds" in stats.summary()
     calls.clear()
     again = C.collect(_cfg(out))  # a rerun neither redoes nor loses anything
@@ -90,7 +92,7 @@ def test_seed_stream_runs_out_when_every_pile_is_rejected(tmp_path, fake_piles):
 def test_second_run_into_the_same_folder_fails_with_one_line(tmp_path, fake_piles, capsys):
     out = tmp_path / "run"
     out.mkdir()
-    held = C._lock(out)  # a first run, still going
+    held = CS.lock(out)  # a first run, still going
     try:
         with pytest.raises(C.CollectError, match="another collection is writing into"):
             C.collect(_cfg(out))
