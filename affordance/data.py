@@ -1,4 +1,4 @@
-"""On-disk dataset of executed retrievals and adaptations, and its torch Dataset.
+"""On-disk dataset of executed retrievals and adaptations: samples, format, writer, reader.
 
 Layout: a directory (one per writer; a root whose subdirectories are such directories is
 read as their union, which is how parallel collectors share a dataset)::
@@ -52,9 +52,11 @@ manifest without it) or ``"place_module"`` (the second pass, the place module's 
 for a random pick: the data of the paper's pick label). A failed pick-and-place keeps its
 judge's reason (``"adaptation_out_of_pile"``, ...), which makes its label 0.
 
-Writers: :class:`ShardWriter` (atomic shards and manifest, resumable). Reader:
-:class:`ShardDataset` (split by pile, so the same pile never lands in train and val).
-CLI: ``python -m affordance.dataset stats DIR``.
+Writers: :class:`ShardWriter` (atomic shards and manifest, resumable). Readers:
+:func:`read_shard`, :func:`load_dirs` (every shard checked by :func:`check_samples`); the
+torch Dataset over them is :class:`~affordance.dataset.ShardDataset` (split by pile, so the
+same pile never lands in train and val), and ``python -m affordance.dataset stats DIR`` its
+CLI.
 """
 
 from __future__ import annotations
@@ -67,15 +69,11 @@ import json
 import os
 import pathlib
 import re
-import sys
 import zipfile
-import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import torch
-from torch.utils.data import Dataset
 
 from taichi_garment.atomic import atomic_write
 
@@ -86,20 +84,18 @@ __all__ = [
     "UNLABELLED",
     "DataError",
     "SampleKind",
-    "DataSplit",
     "RetrievalSample",
     "AdaptationSample",
     "ShardWriter",
-    "ShardDataset",
+    "FIELDS",
     "read_manifest",
     "read_shard",
+    "dataset_dirs",
+    "load_dirs",
     "check_samples",
     "LABEL_VALUES",
-    "dataset_stats",
-    "pile_in_val",
     "PlaceSource",
     "place_sources",
-    "main",
 ]
 
 DATA_FORMAT = "taichi-garment-affordance-data"
@@ -131,14 +127,9 @@ class PlaceSource(enum.Enum):
     PLACE_MODULE = "place_module"  # the place module's argmax for the pick (second pass)
 
 
-class DataSplit(enum.Enum):
-    TRAIN = "train"
-    VAL = "val"
-    ALL = "all"
-
-
+# The fields of a shard of each sample kind (the table above).
 _COMMON = ("points", "garment_ids", "categories", "label", "scene", "pile_seed", "reason")
-_FIELDS = {
+FIELDS = {
     SampleKind.RETRIEVAL: _COMMON + ("action_point", "action_index"),
     SampleKind.ADAPTATION: _COMMON
     + (
@@ -324,7 +315,9 @@ def _require_dataset_dir(root: pathlib.Path) -> None:
         raise DataError(f"{root}: no such dataset directory")
 
 
-def _dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+def dataset_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    """The dataset directories of ``root``: itself when it holds a manifest, otherwise its
+    subdirectories that do (parallel collectors' outputs); :class:`DataError` if none."""
     _require_dataset_dir(root)
     if (root / MANIFEST).is_file():
         return [root]
@@ -342,7 +335,7 @@ class ShardWriter:
     directory continues after its last listed shard; :meth:`completed_piles` tells a collector
     which piles it need not redo. Samples still buffered at a crash are lost (at most
     ``shard_size - 1``): collect them again. One writer per directory (parallel collectors:
-    one subdirectory each; :class:`ShardDataset` reads a root of those).
+    one subdirectory each; :class:`~affordance.dataset.ShardDataset` reads a root of those).
     """
 
     def __init__(
@@ -519,7 +512,7 @@ def _share_clouds(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def read_shard(path: os.PathLike | str, sample_kind: SampleKind | str) -> dict[str, np.ndarray]:
     """Every field of one shard (either format version) with ``points`` per sample."""
     path = pathlib.Path(path)
-    keys = _FIELDS[SampleKind(sample_kind)]
+    keys = FIELDS[SampleKind(sample_kind)]
     with np.load(path, allow_pickle=False) as z:
         expect = len(z["label"])
     return _load_shard(path, keys, expect)
@@ -607,7 +600,7 @@ def check_samples(arrays: Mapping[str, np.ndarray], where: str, *,
                                     f"{int(bad.sum())} sample(s)")
 
 
-def _load_dirs(
+def load_dirs(
     dirs: Sequence[pathlib.Path], keys: Sequence[str], kind: SampleKind | None
 ) -> tuple[dict[str, np.ndarray], SampleKind, int]:
     """The ``keys`` of every shard of ``dirs``; every shard is read whole and checked
@@ -622,7 +615,7 @@ def _load_dirs(
         kinds.add(k)
         npts.add(int(m["num_points"]))
         for sh in m["shards"]:
-            arr = _load_shard(d / sh["file"], _FIELDS[k], int(sh["num_samples"]))
+            arr = _load_shard(d / sh["file"], FIELDS[k], int(sh["num_samples"]))
             check_samples(arr, str(d / sh["file"]))
             for key in keys:
                 parts[key].append(arr[key])
@@ -643,297 +636,10 @@ def place_sources(root: os.PathLike | str) -> set[PlaceSource]:
     """The place sources of the adaptation datasets under ``root`` (a manifest without
     ``meta["place_source"]`` is random-strategy data)."""
     out = set()
-    for d in _dataset_dirs(pathlib.Path(root)):
+    for d in dataset_dirs(pathlib.Path(root)):
         source = read_manifest(d).get("meta", {}).get("place_source", PlaceSource.RANDOM.value)
         try:
             out.add(PlaceSource(source))
         except ValueError:
             raise DataError(f"{d}: unknown place_source {source!r}") from None
     return out
-
-
-# --------------------------------------------------------------------------- split
-
-
-def _pile_u(scene: str, pile_seed: int, seed: int) -> float:
-    s = int(pile_seed) % (1 << 64)
-    words = [int(seed) % (1 << 32), zlib.crc32(scene.encode()), s & 0xFFFFFFFF, s >> 32]
-    return float(np.random.default_rng(words).random())
-
-
-def pile_in_val(scene: str, pile_seed: int, val_fraction: float, seed: int = 0) -> bool:
-    """Whether pile ``(scene, pile_seed)`` is held out: a draw seeded by the pile itself, so
-    a pile's split never changes when the dataset grows."""
-    return _pile_u(scene, pile_seed, seed) < val_fraction
-
-
-def _val_mask(
-    scene: np.ndarray, pile_seed: np.ndarray, val_fraction: float, seed: int
-) -> np.ndarray:
-    piles = sorted({(str(s), int(p)) for s, p in zip(scene, pile_seed)})
-    u = {p: _pile_u(*p, seed) for p in piles}
-    val = {p for p in piles if u[p] < val_fraction}
-    # Small datasets can draw no held-out pile at all (or only held-out ones); force one
-    # each way so that there is something to validate and to train on.
-    if val_fraction > 0 and len(piles) >= 2:
-        if not val:
-            val = {min(piles, key=u.get)}
-        if len(val) == len(piles):
-            val.discard(max(piles, key=u.get))
-    return np.array([(str(s), int(p)) in val for s, p in zip(scene, pile_seed)], dtype=bool)
-
-
-# --------------------------------------------------------------------------- dataset
-
-
-def _cloud_ids(points: np.ndarray) -> np.ndarray:
-    """(M,) int64: samples with bit-identical clouds (M, N, 3) share an id (0, 1, ...).
-
-    The collector labels many actions from one settled pile, so most samples share their
-    observation; a batch then needs one forward pass per distinct cloud, not per sample.
-    """
-    ids = np.empty(len(points), dtype=np.int64)
-    seen: dict[tuple[int, bytes], int] = {}
-    for i, cloud in enumerate(points):
-        raw = np.ascontiguousarray(cloud).tobytes()
-        ids[i] = seen.setdefault((zlib.crc32(raw), raw[:64]), len(seen))
-    return ids
-
-
-def cloud_batches(
-    cloud_ids: np.ndarray, batch_size: int, generator: torch.Generator
-) -> list[list[int]]:
-    """An epoch of batches (sample indices) that keep each cloud's samples together.
-
-    Clouds come in a random order (``generator``), and each batch takes whole clouds until
-    it holds ``batch_size`` samples or more (a cloud with more samples than that forms
-    its own batch). Every sample appears once.
-    """
-    clouds = np.unique(cloud_ids)
-    order = clouds[torch.randperm(len(clouds), generator=generator).numpy()]
-    # Sample indices grouped by cloud in one sort (stable: index order within a cloud).
-    by_cloud = np.argsort(cloud_ids, kind="stable")
-    bounds = np.searchsorted(cloud_ids[by_cloud], clouds)
-    ends = np.append(bounds[1:], len(by_cloud))
-    members = {int(c): by_cloud[lo:hi].tolist() for c, lo, hi in zip(clouds, bounds, ends)}
-    batches, current = [], []
-    for c in order:
-        current.extend(members[int(c)])
-        if len(current) >= batch_size:
-            batches.append(current)
-            current = []
-    if current:
-        batches.append(current)
-    return batches
-
-
-class ShardDataset(Dataset):
-    """The samples of a dataset directory that module ``kind`` learns from.
-
-    Items are dicts of tensors: ``points`` (N, 3) float32, ``label`` () float32, ``index`` ()
-    int64 (the supervised point: ``action_index`` for retrieval, ``pick_index`` for pick,
-    ``place_index`` for place) and, for place, ``pick_index`` () int64 (the condition).
-
-    The split is by pile: ``val`` holds the piles drawn by :func:`pile_in_val` (at least one
-    when there are two or more piles). ``scene`` keeps one scene only. Unlabelled adaptation
-    samples (label 255) raise :class:`DataError` unless ``require_labels=False``; label them
-    with :meth:`set_labels`. Everything is loaded into memory up front (float32 clouds:
-    48 KiB per 4096-point sample, twice that for adaptation samples).
-    """
-
-    def __init__(
-        self,
-        root: os.PathLike | str,
-        kind: ModuleKind | str,
-        split: DataSplit | str = DataSplit.TRAIN,
-        val_fraction: float = 0.1,
-        seed: int = 0,
-        *,
-        scene: str | None = None,
-        require_labels: bool = True,
-    ) -> None:
-        self.root = pathlib.Path(root)
-        self.kind = ModuleKind.parse(kind)
-        self.split = DataSplit(split)
-        if not 0.0 <= val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        self.sample_kind = SampleKind.for_module(self.kind)
-        keys = _FIELDS[self.sample_kind]
-        arrays, _, self.num_points = _load_dirs(_dataset_dirs(self.root), keys, self.sample_kind)
-        n = len(arrays["label"])
-        keep = np.ones(n, dtype=bool)
-        if scene is not None:
-            keep &= arrays["scene"] == scene
-            if not keep.any():
-                found = sorted(set(arrays["scene"].tolist()))
-                raise DataError(f"{self.root}: no samples of scene {scene!r}; scenes: {found}")
-        if self.split is not DataSplit.ALL:
-            val = _val_mask(arrays["scene"][keep], arrays["pile_seed"][keep], val_fraction, seed)
-            sub = val if self.split is DataSplit.VAL else ~val
-            idx = np.flatnonzero(keep)[sub]
-        else:
-            idx = np.flatnonzero(keep)
-        self.arrays = {k: v[idx] for k, v in arrays.items()}
-        if require_labels and self.num_unlabelled:
-            raise DataError(
-                f"{self.root}: {self.num_unlabelled} adaptation samples are "
-                "unlabelled; label them with a retrieval checkpoint first"
-            )
-        self.cloud_ids = _cloud_ids(self.arrays["points"])
-        self._target = {
-            ModuleKind.RETRIEVAL: "action_index",
-            ModuleKind.PICK: "pick_index",
-            ModuleKind.PLACE: "place_index",
-        }[self.kind]
-
-    def __len__(self) -> int:
-        return len(self.arrays["label"])
-
-    @property
-    def num_unlabelled(self) -> int:
-        return int((self.arrays["label"] == UNLABELLED).sum())
-
-    def set_labels(
-        self,
-        labels: np.ndarray,
-        p_high_before: np.ndarray | None = None,
-        p_high_after: np.ndarray | None = None,
-    ) -> None:
-        """Replace the (in-memory) labels, e.g. with the margin rule's."""
-        labels = np.asarray(labels, dtype=np.uint8)
-        if labels.shape != (len(self),) or not np.isin(labels, (0, 1)).all():
-            raise ValueError(f"labels must be ({len(self)},) of 0/1")
-        self.arrays["label"] = labels
-        if p_high_before is not None:
-            self.arrays["p_high_before"] = np.asarray(p_high_before, dtype=np.float32)
-        if p_high_after is not None:
-            self.arrays["p_high_after"] = np.asarray(p_high_after, dtype=np.float32)
-
-    def summary(self) -> dict[str, Any]:
-        """Plain-data description (stored in checkpoints)."""
-        lab = collections.Counter(int(v) for v in self.arrays["label"])
-        return {
-            "root": str(self.root),
-            "kind": self.kind.value,
-            "split": self.split.value,
-            "num_samples": len(self),
-            "num_points": self.num_points,
-            "num_piles": len(
-                {(s, int(p)) for s, p in zip(self.arrays["scene"], self.arrays["pile_seed"])}
-            ),
-            "scenes": dict(collections.Counter(self.arrays["scene"].tolist())),
-            "labels": {str(k): v for k, v in sorted(lab.items())},
-        }
-
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        a = self.arrays
-        item = {
-            "points": torch.from_numpy(a["points"][i]),
-            "label": torch.tensor(float(a["label"][i])),
-            "index": torch.tensor(int(a[self._target][i])),
-            "cloud": torch.tensor(int(self.cloud_ids[i])),
-        }
-        if self.kind is ModuleKind.PLACE:
-            item["pick_index"] = torch.tensor(int(a["pick_index"][i]))
-        return item
-
-
-# --------------------------------------------------------------------------- stats CLI
-
-
-def _kind_groups(root: pathlib.Path) -> list[list[pathlib.Path]]:
-    """The dataset directories under ``root`` grouped by sample kind (a collector's output
-    holds a retrieval and an adaptation dataset side by side)."""
-    groups: dict[str, list[pathlib.Path]] = {}
-    for d in _dataset_dirs(root):
-        groups.setdefault(str(read_manifest(d).get("sample_kind")), []).append(d)
-    return list(groups.values())
-
-
-def dataset_stats(root: os.PathLike | str,
-                  dirs: Sequence[pathlib.Path] | None = None) -> dict[str, Any]:
-    """Counts per scene, label balance, failure reasons and category mix (no clouds read)."""
-    dirs = list(dirs) if dirs is not None else _dataset_dirs(pathlib.Path(root))
-    keys = ("label", "scene", "pile_seed", "reason", "categories")
-    a, kind, npts = _load_dirs(dirs, keys, None)
-    per_scene: dict[str, dict[str, Any]] = {}
-    for scene in sorted(set(a["scene"].tolist())):
-        m = a["scene"] == scene
-        lab = a["label"][m]
-        cats = collections.Counter(c for row in a["categories"][m] for c in row if c)
-        per_scene[scene] = {
-            "samples": int(m.sum()),
-            "piles": len(set(a["pile_seed"][m].tolist())),
-            "success": int((lab == 1).sum()),
-            "failure": int((lab == 0).sum()),
-            "unlabelled": int((lab == UNLABELLED).sum()),
-            "reasons": dict(collections.Counter(r for r in a["reason"][m].tolist() if r)),
-            "categories": dict(sorted(cats.items())),
-        }
-    return {
-        "root": str(root),
-        "sample_kind": kind.value,
-        "num_points": npts,
-        "num_samples": len(a["label"]),
-        "directories": len(dirs),
-        "scenes": per_scene,
-    }
-
-
-def _print_stats(st: Mapping[str, Any]) -> None:
-    print(
-        f"{st['root']}: {st['num_samples']} {st['sample_kind']} samples of "
-        f"{st['num_points']}-point clouds in {st['directories']} director"
-        f"{'y' if st['directories'] == 1 else 'ies'}"
-    )
-    for scene, s in st["scenes"].items():
-        labelled = s["success"] + s["failure"]
-        rate = f"{s['success'] / labelled:.1%}" if labelled else "n/a"
-        print(
-            f"  {scene}: {s['samples']} samples, {s['piles']} piles, success {s['success']} /"
-            f" failure {s['failure']} (success rate {rate})"
-            + (f", unlabelled {s['unlabelled']}" if s["unlabelled"] else "")
-        )
-        if s["reasons"]:
-            print(
-                "    failure reasons: "
-                + ", ".join(f"{k} {v}" for k, v in sorted(s["reasons"].items()))
-            )
-        print(
-            "    category mix (garments over samples): "
-            + (", ".join(f"{k} {v}" for k, v in s["categories"].items()) or "none")
-        )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    from scenes.cli import parse_command_line
-    from taichi_garment.validation import ArgumentParser
-
-    p = ArgumentParser(
-        prog="python -m affordance.dataset", description="Inspect an affordance dataset directory."
-    )
-    # Subcommand parsers of the same class: their errors are one line too.
-    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
-    st = sub.add_parser("stats", help="counts per scene, label balance, category mix")
-    st.add_argument("dir", help="dataset directory (or a root of per-worker directories)")
-    st.add_argument("--json", action="store_true", help="print the stats as JSON")
-    args, status = parse_command_line(p, argv)
-    if args is None:
-        return status
-    try:
-        groups = _kind_groups(pathlib.Path(args.dir))
-        stats = [dataset_stats(g[0] if len(groups) > 1 and len(g) == 1 else args.dir, g)
-                 for g in groups]
-    except DataError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.json:  # one object, or one per sample kind for a collector's output
-        print(json.dumps(stats[0] if len(stats) == 1 else stats, indent=1))
-    else:
-        for st_ in stats:
-            _print_stats(st_)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -180,7 +180,7 @@ def run(scene: str, out: os.PathLike | str, sizes: PipelineConfig, *, seed: int 
                        resume=(train_dir / "last.pt").is_file(), progress=progress)
     result = train(tcfg)
     last = result.history[-1] if result.history else {}
-    from .data import ShardDataset
+    from .dataset import ShardDataset
 
     labels = ShardDataset(data / "retrieval", "retrieval", split="all").arrays["label"]
 

@@ -54,15 +54,8 @@ from tqdm import tqdm
 from taichi_garment.atomic import atomic_write
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .data import (
-    DataError,
-    DataSplit,
-    PlaceSource,
-    ShardDataset,
-    check_samples,
-    cloud_batches,
-    place_sources,
-)
+from .data import DataError, PlaceSource, check_samples, place_sources
+from .dataset import DataSplit, ShardDataset, cloud_batches
 from .modules import (
     PAPER_CALIBRATION_PRECISION,
     PAPER_HIGH_THRESHOLD,

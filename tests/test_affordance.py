@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from affordance import data as D
+from affordance import dataset as DS
 from affordance import pointnet2 as P
 from affordance import train as T
 from affordance.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -334,7 +335,7 @@ def test_shard_writer_resume(tmp_path, rng):
     assert m["num_samples"] == 14 and [s["file"] for s in m["shards"]] == [
         f"shard-{i:05d}.npz" for i in range(4)]
     assert not list(root.glob(".*.tmp"))
-    ds = D.ShardDataset(root, "retrieval", split="all")
+    ds = DS.ShardDataset(root, "retrieval", split="all")
     assert sorted(ds.arrays["pile_seed"].tolist()) == list(range(14))  # none lost, none twice
     assert ds.arrays["points"].shape == (14, 96, 3)
     with pytest.raises(D.DataError, match="retrieval samples"):
@@ -347,20 +348,20 @@ def test_dataset_split_by_pile_and_stats(tmp_path, rng, capsys):
         for pile in range(30):
             for _ in range(3):
                 w.add(_retrieval_sample(rng, pile, scene="sofa" if pile % 3 else "basket"))
-    tr = D.ShardDataset(root, ModuleKind.RETRIEVAL, "train", val_fraction=0.3, seed=1)
-    va = D.ShardDataset(root, ModuleKind.RETRIEVAL, "val", val_fraction=0.3, seed=1)
+    tr = DS.ShardDataset(root, ModuleKind.RETRIEVAL, "train", val_fraction=0.3, seed=1)
+    va = DS.ShardDataset(root, ModuleKind.RETRIEVAL, "val", val_fraction=0.3, seed=1)
     piles = lambda ds: set(zip(ds.arrays["scene"].tolist(), ds.arrays["pile_seed"].tolist()))  # noqa: E731
     assert len(tr) + len(va) == 90 and len(va) > 0
     assert not piles(tr) & piles(va)
     item = tr[0]
     assert item["points"].shape == (96, 3) and item["index"].dtype == torch.int64
-    only = D.ShardDataset(root, "retrieval", "all", scene="basket")
+    only = DS.ShardDataset(root, "retrieval", "all", scene="basket")
     assert set(only.arrays["scene"].tolist()) == {"basket"}
     with pytest.raises(D.DataError, match="no samples of scene"):
-        D.ShardDataset(root, "retrieval", scene="washer")
+        DS.ShardDataset(root, "retrieval", scene="washer")
     with pytest.raises(D.DataError, match="adaptation samples needed"):
-        D.ShardDataset(root, "place")
-    assert D.main(["stats", str(root)]) == 0
+        DS.ShardDataset(root, "place")
+    assert DS.main(["stats", str(root)]) == 0
     out = capsys.readouterr().out
     assert "90 retrieval samples" in out and "tshirt" in out and "basket" in out
     # A collector's output: a retrieval and an adaptation dataset side by side.
@@ -369,10 +370,10 @@ def test_dataset_split_by_pile_and_stats(tmp_path, rng, capsys):
     with D.ShardWriter(tmp_path / "run" / "retrieval", "retrieval") as w:
         w.add(_retrieval_sample(rng, 0))
     capsys.readouterr()
-    assert D.main(["stats", str(tmp_path / "run")]) == 0
+    assert DS.main(["stats", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out
     assert "1 adaptation samples" in out and "1 retrieval samples" in out
-    assert D.main(["stats", str(tmp_path / "nope")]) == 2
+    assert DS.main(["stats", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no such dataset directory" in err
 
@@ -385,11 +386,11 @@ def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
             for k in range(4):  # four labelled grasps of one observed pile
                 w.add(D.RetrievalSample(pts, np.zeros(96, np.int16), ["tshirt"], pts[k * 7],
                                         k % 2, "sofa", pile))
-    ds = D.ShardDataset(root, "retrieval", "all")
+    ds = DS.ShardDataset(root, "retrieval", "all")
     ids = ds.cloud_ids
     assert len(np.unique(ids)) == 6
     assert all(len(np.unique(ds.arrays["pile_seed"][ids == c])) == 1 for c in np.unique(ids))
-    batches = D.cloud_batches(ids, 10, torch.Generator().manual_seed(0))
+    batches = DS.cloud_batches(ids, 10, torch.Generator().manual_seed(0))
     flat = sorted(i for b in batches for i in b)
     assert flat == list(range(len(ds)))  # every sample once
     for b in batches:  # no cloud split across batches
@@ -412,7 +413,7 @@ def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
             for k in range(3):
                 w.add(D.AdaptationSample(pts, np.zeros(96, np.int16), ["skirt"], pts[k],
                                          pts[40 + k], pts + 0.01, "sofa", pile, label=k % 2))
-    ads = D.ShardDataset(root, "place", "all")
+    ads = DS.ShardDataset(root, "place", "all")
     assert len(np.unique(ads.cloud_ids)) == 3
     place = build_model("place", PlaceConfig.tiny()).eval()
     batch = torch.utils.data.default_collate([ads[i] for i in range(len(ads))])
@@ -482,7 +483,7 @@ def test_train_pick_place_with_margin_labels(tmp_path, rng):
     assert D.place_sources(root) == {D.PlaceSource.RANDOM}
     assert D.place_sources(picks) == {D.PlaceSource.PLACE_MODULE}
     with pytest.raises(D.DataError, match="unlabelled"):
-        D.ShardDataset(root, "pick")
+        DS.ShardDataset(root, "pick")
 
     def cfg(kind, data, **kw):
         return T.TrainConfig(module=kind, data=str(data), out=str(tmp_path / kind.value),
@@ -536,7 +537,7 @@ def test_retrieval_training_stores_a_calibrated_threshold(tmp_path, rng):
                         epochs=1, batch_size=16, model_size="tiny", val_fraction=0.4,
                         progress=False)
     res = T.train(cfg)
-    val = D.ShardDataset(root, "retrieval", split="val", val_fraction=0.4)
+    val = DS.ShardDataset(root, "retrieval", split="val", val_fraction=0.4)
     scores, labels, _ = T.held_out_scores(res.model, val, 16, torch.device("cpu"))
     want = calibrate_high_threshold(scores, labels)
     for path in (res.best_checkpoint, res.last_checkpoint):
@@ -562,6 +563,6 @@ def test_failed_adaptation_is_labelled_zero(tmp_path, rng):
                                        "adaptation_dragged_out")):
             s = _adaptation_sample(rng, pile)
             w.add(dataclasses.replace(s, reason=reason))
-    ds = D.ShardDataset(root, "place", split="all", require_labels=False)
+    ds = DS.ShardDataset(root, "place", split="all", require_labels=False)
     T.label_adaptation(ds, Confident(RetrievalNetConfig.tiny()), MarginRule())
     assert ds.arrays["label"].tolist() == [1, 0, 1, 0]

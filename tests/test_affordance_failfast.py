@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import affordance.data as D
+import affordance.dataset as DS
 
 
 def _run(main, argv, capsys) -> tuple[int, list[str]]:
@@ -102,14 +103,14 @@ def test_random_bytes_shard_is_one_clear_line(dataset, tmp_path, capsys, monkeyp
     shard.write_bytes(np.random.default_rng(1).bytes(4096))
     monkeypatch.setattr(T, "fit", lambda *a, **k: pytest.fail("trained on a bad shard"))
     for main, argv in ((T.main, _train_args(dataset, tmp_path / "run")),
-                       (D.main, ["stats", str(dataset)])):
+                       (DS.main, ["stats", str(dataset)])):
         code, err = _run(main, argv, capsys)
         assert code == 2 and len(err) == 1, err
         assert "not an npz shard" in err[0] and "pickle" not in err[0], err
 
 
 def test_dataset_stats_on_a_file(a_file, capsys):
-    code, err = _run(D.main, ["stats", str(a_file)], capsys)
+    code, err = _run(DS.main, ["stats", str(a_file)], capsys)
     assert code == 2 and len(err) == 1 and "is a file, not a dataset directory" in err[0]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 import affordance.data as D
+import affordance.dataset as DS
 import affordance.evaluate as E
 import affordance.modules as M
 import affordance.train as T
@@ -12,9 +13,9 @@ from affordance.checkpoint import load_checkpoint, save_checkpoint
 
 
 def test_distinct_names():
-    assert {s.value for s in D.DataSplit} == {"train", "val", "all"}
+    assert {s.value for s in DS.DataSplit} == {"train", "val", "all"}
     assert E.EvalSplit.NOVEL_SHAPES.value == "novel_shapes"
-    for mod in (D, E, M, T):
+    for mod in (D, DS, E, M, T):
         assert not hasattr(mod, "Split") and not hasattr(mod, "RetrievalConfig")
     assert callable(T.validate) and not hasattr(T, "evaluate")
     import scenes.config

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import affordance.data as D
+import affordance.dataset as DS
 import affordance.train as T
 
 
@@ -59,7 +60,7 @@ def test_train_and_stats_refuse_the_same_shard(tmp_path, capsys, monkeypatch, co
     monkeypatch.setattr(T, "fit", lambda *a, **k: pytest.fail("trained on bad data"))
     train_args = ["--module", "retrieval", "--data", str(root), "--out", str(tmp_path / "run"),
                   "--model-size", "tiny", "--no-progress"]
-    for main, argv in ((T.main, train_args), (D.main, ["stats", str(root)])):
+    for main, argv in ((T.main, train_args), (DS.main, ["stats", str(root)])):
         code, err = _run(main, argv, capsys)
         assert code == 2 and len(err) == 1 and message in err[0], err
     assert not (tmp_path / "run" / "last.pt").exists()
@@ -67,8 +68,8 @@ def test_train_and_stats_refuse_the_same_shard(tmp_path, capsys, monkeypatch, co
 
 def test_clean_shard_passes_both(tmp_path, capsys):
     root = _dataset(tmp_path / "ds")
-    assert D.main(["stats", str(root)]) == 0
-    D.check_samples(D.ShardDataset(root, "retrieval", split="all").arrays, str(root))
+    assert DS.main(["stats", str(root)]) == 0
+    D.check_samples(DS.ShardDataset(root, "retrieval", split="all").arrays, str(root))
 
 
 def test_array_data_refuses_nan_and_bad_labels():

@@ -26,10 +26,10 @@ from affordance.data import (
     AdaptationSample,
     RetrievalSample,
     SampleKind,
-    ShardDataset,
     read_manifest,
     read_shard,
 )
+from affordance.dataset import ShardDataset
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = dict(scene="washer", piles=3, retrievals_per_pile=1, pick_place_per_pile=1, seed=7,

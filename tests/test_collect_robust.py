@@ -12,6 +12,7 @@ from affordance import collect as C
 from affordance import collect_job as CJ
 from affordance import collect_sink as CS
 from affordance import data as D
+from affordance import dataset as DS
 from affordance.data import RetrievalSample
 
 
@@ -52,7 +53,7 @@ def fake_piles(monkeypatch):
 
 
 def _accepted(out) -> list[int]:
-    ds = D.ShardDataset(out / "retrieval", "retrieval", split="all")
+    ds = DS.ShardDataset(out / "retrieval", "retrieval", split="all")
     return sorted(set(ds.arrays["pile_seed"].tolist()))
 
 
@@ -114,7 +115,7 @@ def test_one_cloud_per_pile_in_a_shard(tmp_path, fake_piles):
     with np.load(d / "shard-00000.npz") as z:
         assert "points" not in z.files
         assert z["clouds"].shape == (1, 16, 3) and z["cloud_index"].tolist() == [0] * 5
-    ds = D.ShardDataset(d, "retrieval", split="all")
+    ds = DS.ShardDataset(d, "retrieval", split="all")
     assert ds.arrays["points"].shape == (5, 16, 3) and len(np.unique(ds.cloud_ids)) == 1
 
 
@@ -136,7 +137,7 @@ def test_version_1_shards_are_still_read(tmp_path):
     (root / D.MANIFEST).write_text(json.dumps(manifest))
     with np.load(shard) as z:
         assert "points" in z.files and "clouds" not in z.files
-    ds = D.ShardDataset(root, "retrieval", split="all")
+    ds = DS.ShardDataset(root, "retrieval", split="all")
     np.testing.assert_array_equal(ds.arrays["points"], np.stack([s.points for s in samples]))
     # Appending to it writes a version 2 shard beside the old one; both read.
     job2 = PileJob(scene="washer", index=1, pile_seed=12, retrievals=2, pick_places=0,
@@ -144,6 +145,6 @@ def test_version_1_shards_are_still_read(tmp_path):
     with D.ShardWriter(root, "retrieval") as w:
         w.extend(_samples(job2, 2))
     assert D.read_manifest(root)["version"] == 2
-    ds = D.ShardDataset(root, "retrieval", split="all")
+    ds = DS.ShardDataset(root, "retrieval", split="all")
     assert sorted(ds.arrays["pile_seed"].tolist()) == [11, 11, 11, 12, 12]
-    assert D.main(["stats", str(root)]) == 0
+    assert DS.main(["stats", str(root)]) == 0
