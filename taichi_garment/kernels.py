@@ -305,21 +305,32 @@ def _sort_row(i, count, nbr: ti.template()):
 
 
 @ti.func
+def _owns(ri, i, rj, j):
+    """Whether particle i (radius ri m) finds the pair (i, j) at a build: the one of larger
+    radius does (its search reaches the pair's contact distance), the larger index on a
+    tie; the build then adds i to j's list."""
+    return rj < ri or (rj == ri and j < i)
+
+
+@ti.func
 def _scan_run(
     i, xi, ri, gi, count, first, last, margin, bucket_items: ti.template(),
     bucket_points: ti.template(), rest: ti.template(), excl_offsets: ti.template(),
     excl_indices: ti.template(), nbr: ti.template(),
 ):
-    """Append the partners of i among bucket slots [first, last) to its row (sorted later)."""
+    """Append the partners of i that i owns (:func:`_owns`) among bucket slots
+    [first, last) to its row (sorted later)."""
     for slot in range(first, last):
         q = bucket_points[slot]
-        reach = _pair_distance(ri, q[3])
-        d = xi - ti.Vector([q[0], q[1], q[2]])
-        within = reach + margin
-        if d.dot(d) < within * within:
-            item = bucket_items[slot]
-            if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets, excl_indices):
-                count = _append(i, item[0], count, nbr)
+        item = bucket_items[slot]
+        if _owns(ri, i, q[3], item[0]):
+            reach = _pair_distance(ri, q[3])
+            d = xi - ti.Vector([q[0], q[1], q[2]])
+            within = reach + margin
+            if d.dot(d) < within * within:
+                if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets,
+                                excl_indices):
+                    count = _append(i, item[0], count, nbr)
     return count
 
 
@@ -362,19 +373,20 @@ def _find_partners(
     i, x: ti.template(), rest: ti.template(), radius: ti.template(), garment: ti.template(),
     excl_offsets: ti.template(), excl_indices: ti.template(), bucket_start: ti.template(),
     bucket_items: ti.template(), bucket_points: ti.template(), nbr: ti.template(),
-    cell, margin, max_radius, mask,
+    cell, margin, mask,
 ):
-    """Fill nbr[i] with the partners of enabled particle i; returns their count.
+    """Fill nbr[i] with the partners that enabled particle i owns (:func:`_owns`); returns
+    their count.
 
-    Scans the rows of cells (along x) within the largest contact distance of i
-    (:func:`_pair_distance` with ``max_radius``) + ``margin`` m of x_i,
-    each only over the cells its part of the query sphere crosses."""
+    Scans the rows of cells (along x) within 2 r_i + ``margin`` m of x_i (the contact
+    distance of every pair i owns, plus the margin), each only over the cells its part
+    of the query sphere crosses."""
     inv_cell = 1.0 / cell
     xi = x[i]
     ri = radius[i]
     gi = garment[i]
     ci = _cell_of(xi, inv_cell)
-    search = _pair_distance(ri, max_radius) + margin
+    search = _pair_distance(ri, ri) + margin  # the largest of the pairs i owns
     span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
     count = 0
     for dz in range(-span, span + 1):
@@ -436,6 +448,7 @@ def build_neighbors(
     bucket_start: IArr,
     bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
+    own_count: IArr,
     nbr: IArr2,
     nbr_count: IArr,
     longest: IArr,
@@ -444,7 +457,6 @@ def build_neighbors(
     boxes: Vec3Arr2,
     cell: ti.f32,
     margin: ti.f32,
-    max_radius: ti.f32,
 ):
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
     that may collide with it and lies within 2 max(r_i, r_j) + ``margin`` m, in rows of
@@ -456,9 +468,13 @@ def build_neighbors(
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
-    radius m); ``cell`` m >= 2 ``max_radius`` + ``margin`` keeps each scan to 3 x 3 rows.
-    Lists are kept sorted by index, so they do not depend on the order candidates are
-    visited in: deterministic.
+    radius m); ``cell`` m >= twice the largest radius + ``margin`` keeps each scan to 3 x 3
+    rows. Each pair is found once, by the particle that owns it (:func:`_owns`), which
+    searches only as far as its own radius needs: a fine garment's particles no longer
+    scan the sphere a coarse garment's contact distance needs. ``own_count`` (N,) keeps
+    how many each found; a second pass adds the owner to each partner's row (atomic
+    slots, in any order). Rows are then sorted by index, so they do not depend on the
+    order candidates were visited or added in: deterministic.
     """
     mask = bucket_start.shape[0] - 3
     longest[0] = 0
@@ -470,10 +486,21 @@ def build_neighbors(
         if enabled[i] != 0:
             count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
                                    bucket_start, bucket_items, bucket_points, nbr,
-                                   cell, margin, max_radius, mask)
-            ti.atomic_max(longest[0], count)
-            if count <= nbr.shape[1]:
-                count = _sort_row(i, count, nbr)
+                                   cell, margin, mask)
+        own_count[i] = count
+        nbr_count[i] = count
+    for i in x:
+        # Slots below own_count[j] are j's own finds, never written here.
+        for k in range(ti.min(own_count[i], nbr.shape[1])):
+            j = nbr[i, k]
+            slot = ti.atomic_add(nbr_count[j], 1)
+            if slot < nbr.shape[1]:
+                nbr[j, slot] = i
+    for i in x:
+        count = nbr_count[i]
+        ti.atomic_max(longest[0], count)
+        if count <= nbr.shape[1]:
+            count = _sort_row(i, count, nbr)
         nbr_count[i] = ti.min(count, nbr.shape[1])
     _measure_positions(x, enabled, spread, spread_starts, boxes)
 

@@ -180,6 +180,7 @@ class Solver:
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
+        self._own_count = ti.ndarray(ti.i32, shape=n)
         self._longest = ti.ndarray(ti.i32, shape=1)
         spread, spread_starts = spread_blocks(model.data)
         self._spread = _ndarray(spread, ti.i32)
@@ -304,10 +305,9 @@ class Solver:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-                self._bucket_items, self._bucket_points, self._nbr, self._nbr_count,
-                self._longest, self._spread, self._spread_starts, self._boxes, self._cell,
-                self.config.contact_margin,
-                m.max_contact_radius,
+                self._bucket_items, self._bucket_points, self._own_count, self._nbr,
+                self._nbr_count, self._longest, self._spread, self._spread_starts,
+                self._boxes, self._cell, self.config.contact_margin,
             )  # fmt: skip
             longest = int(self._longest.to_numpy()[0])
             self.stats.longest_list = max(self.stats.longest_list, longest)

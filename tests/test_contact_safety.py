@@ -107,6 +107,65 @@ def test_neighbour_lists_grow_instead_of_dropping(ti_cpu):
     assert solver.neighbor_overflow() == 0
 
 
+def _brute_force_partners(model, x, margin):
+    """Every listed pair by the rule itself: enabled particles closer than
+    2 max(r_i, r_j) + margin, of different garments or, in one garment, neither joined by a
+    spring nor closer than that contact distance at rest."""
+    d = model.data
+    r, g, rest = d.contact_radius, d.particle_garment, d.rest_positions
+    reach = 2.0 * np.maximum(r[:, None], r[None, :])
+    dist = np.linalg.norm(x[:, None] - x[None, :], axis=2)
+    rest_dist = np.linalg.norm(rest[:, None] - rest[None, :], axis=2)
+    same = g[:, None] == g[None, :]
+    ok = (dist < reach + margin) & ~(same & (rest_dist < reach))
+    np.fill_diagonal(ok, False)
+    off, idx = d.contact_exclusion_offsets, d.contact_exclusion_indices
+    for i in range(len(x)):
+        ok[i, idx[off[i] : off[i + 1]]] = False
+    return [set(np.flatnonzero(row)) for row in ok]
+
+
+def test_neighbour_lists_hold_exactly_the_pairs_in_reach_from_both_ends(ti_cpu):
+    # A coarse and a fine sheet crumpled into each other: each pair is found once, by its
+    # particle of larger radius, and added to the other's list (kernels._owns); the lists
+    # must equal the rule's pairs, row by row, sorted.
+    rng = np.random.default_rng(1)
+    b = tg.ModelBuilder()
+    for n, size in ((9, 0.24), (14, 0.12)):
+        v, f = grid_cloth(n, size)
+        b.add_cloth(v * 0.5 + rng.normal(0, 0.01, v.shape) + (0, 0, 0.1), f, rest_vertices=v)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    control.sync()  # the enabled flags the build reads
+    solver._build_neighbors(state.x, control)
+    counts, rows = solver._nbr_count.to_numpy(), solver._nbr.to_numpy()
+    expected = _brute_force_partners(model, state.positions().astype(np.float64),
+                                     solver.config.contact_margin)
+    assert sum(len(e) for e in expected) > 100  # the crumple has contacts to find
+    for i, want in enumerate(expected):
+        row = rows[i, : counts[i]]
+        assert list(row) == sorted(want), i
+
+
+def test_spread_blocks_are_compact_patches_covering_every_particle_once(ti_cpu):
+    from taichi_garment.solver import SPREAD_BLOCK_PARTICLES, spread_blocks
+
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(40, 1.0))  # 25 mm edges: 1 m across, 1,600 particles
+    b.add_cloth(*grid_cloth(10, 0.05))
+    model = b.finalize()
+    spread, starts = spread_blocks(model.data)
+    assert sorted(spread) == list(range(model.num_particles))
+    rest, garment = model.data.rest_positions, model.data.particle_garment
+    for lo, hi in zip(starts[:-1], starts[1:]):
+        block = spread[lo:hi]
+        assert 1 <= block.size <= SPREAD_BLOCK_PARTICLES
+        if garment[block[0]] == 0:  # a patch, not a strip: about 8 x 8 of its 25 mm edges
+            assert np.ptp(rest[block], axis=0).max() <= 12 * 0.025
+        assert len(set(garment[block])) == 1
+
+
 def test_state_or_control_of_another_model_is_refused(ti_cpu):
     def model_of(n):
         b = tg.ModelBuilder()
