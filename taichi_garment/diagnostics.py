@@ -27,7 +27,8 @@ class Crossings:
 
     Attributes:
         edges: (C,2) int64 particle indices of the crossing edges (each edge once).
-        triangles: (C,) int64 index of one triangle each edge passes through.
+        triangles: (C,) int64 index of one triangle each edge passes through: the lowest
+            index among another garment's, if it crosses one, else among its own.
         between_garments: how many of the C edges cross a triangle of another garment.
     """
 
@@ -71,6 +72,26 @@ def _pierces(p, q, a, b, c) -> np.ndarray:
     return opposite & inside
 
 
+def _candidate_pairs(mid, half, edge_group, centroid, tri_r, tri_group):
+    """(edge, triangle) index pairs with |mid_e - centroid_t| <= half_e + tri_r_t bound
+    by group (garment): each pair of groups is searched with its own largest reach, so a
+    fine garment is not searched as far as the coarsest one's triangles need."""
+    found_e, found_t = [], []
+    edge_groups = [np.flatnonzero(edge_group == g) for g in np.unique(edge_group)]
+    tri_groups = [np.flatnonzero(tri_group == g) for g in np.unique(tri_group)]
+    tri_trees = [(t, cKDTree(centroid[t]), float(tri_r[t].max())) for t in tri_groups]
+    for e in edge_groups:
+        tree = cKDTree(mid[e])
+        for t, tri_tree, r in tri_trees:
+            reach = (float(half[e].max()) + r) * (1 + 1e-9)
+            pairs = tree.sparse_distance_matrix(tri_tree, reach, output_type="ndarray")
+            found_e.append(e[pairs["i"]])
+            found_t.append(t[pairs["j"]])
+    if not found_e:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(found_e), np.concatenate(found_t)
+
+
 def count_crossings(
     positions: np.ndarray,
     triangles: np.ndarray,
@@ -108,13 +129,10 @@ def count_crossings(
     tri_r = np.linalg.norm(tri_pts - centroid[:, None], axis=2).max(axis=1)
     mid = 0.5 * (x[edges[:, 0]] + x[edges[:, 1]])
     half = 0.5 * np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
-    reach = float(tri_r.max() + half.max()) * (1 + 1e-9)
-    pairs = cKDTree(centroid).query_ball_point(mid, reach, return_sorted=False)
-    counts = np.fromiter((len(p) for p in pairs), dtype=np.int64, count=len(pairs))
-    if counts.sum() == 0:
+    ei, ti_ = _candidate_pairs(mid, half, garment[edges[:, 0]], centroid, tri_r,
+                               garment[tris[:, 0]])
+    if ei.size == 0:
         return empty
-    ei = np.repeat(np.arange(edges.shape[0]), counts)
-    ti_ = np.fromiter((t for p in pairs for t in p), dtype=np.int64, count=int(counts.sum()))
     hit_e, hit_t = [], []
     for s in range(0, ei.shape[0], _PAIR_CHUNK):
         e, t = ei[s : s + _PAIR_CHUNK], ti_[s : s + _PAIR_CHUNK]
@@ -131,10 +149,13 @@ def count_crossings(
     t = np.concatenate(hit_t)
     if e.size == 0:
         return empty
+    # Per edge, the lowest-index triangle it crosses, one of another garment if any: the
+    # same answer whatever order the candidates came in.
+    other = garment[edges[e, 0]] != garment[tris[t, 0]]
+    order = np.lexsort((t, ~other, e))
+    e, t, other = e[order], t[order], other[order]
     e, first = np.unique(e, return_index=True)
-    t = t[first]
-    between = int(np.sum(garment[edges[e, 0]] != garment[tris[t, 0]]))
-    return Crossings(edges[e], t, between)
+    return Crossings(edges[e], t[first], int(other[first].sum()))
 
 
 def model_crossings(model, positions: np.ndarray, garment_enabled=None) -> Crossings:

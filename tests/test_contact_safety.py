@@ -42,6 +42,23 @@ def test_crossing_count_finds_a_known_crossing_and_nothing_in_a_clean_stack():
     assert count_crossings(stack, faces).count > 0
 
 
+def test_an_edge_through_its_own_and_another_garment_counts_between_garments():
+    # Edges PQ and PR (garment 1) pierce triangle A (garment 0) and triangle B (their own
+    # garment): two crossing edges, between garments, reported with A, in any order.
+    x = np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0],  # A, z = 0
+         [0, 0, 0.5], [1, 0, 0.5], [0, 1, 0.5],  # B, z = 0.5
+         [0.2, 0.2, -1], [0.2, 0.2, 1], [0.3, 0.3, 1]], dtype=np.float64,  # P, Q, R
+    )  # fmt: skip
+    garment = np.array([0, 0, 0, 1, 1, 1, 1, 1, 1])
+    for order in ([0, 1, 2], [2, 1, 0]):
+        tris = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])[order]
+        c = count_crossings(x, tris, garment)
+        assert c.count == 2 and c.between_garments == 2 and c.self_crossings == 0
+        assert c.edges.tolist() == [[6, 7], [6, 8]]
+        assert all(list(tris[t]) == [0, 1, 2] for t in c.triangles)
+
+
 def test_disabled_garments_are_not_counted():
     x, tris = _two_triangles(0.0)
     enabled = np.array([True, True, True, False, False, False])
