@@ -325,6 +325,13 @@ class SceneConfig:
     particle count is unchanged): particle contact keeps cloth layers about 0.8 edge
     lengths apart, so a pile is bulkier than real laundry and a small container holds
     smaller garments.
+
+    ``max_crossings_between_garments``: pile acceptance's last guard: a settled pile in
+    which more than this many mesh edges of one garment pass through another garment's
+    triangles (:func:`taichi_garment.diagnostics.model_crossings`) is redrawn, as is one
+    with a garment outside the region (``max_outside_fraction``); None turns the check off.
+    Garments threaded through each other would be dragged out together by any retrieval.
+    Self-crossings within a garment are not counted: they entangle no two garments.
     """
 
     name: str
@@ -344,6 +351,7 @@ class SceneConfig:
     resolution_scale: float = 1.0
     garment_scale: float = 1.0
     max_outside_fraction: float = 0.05
+    max_crossings_between_garments: int | None = 0
     max_pile_attempts: int = 6
 
     def __post_init__(self):
@@ -355,6 +363,10 @@ class SceneConfig:
         _require(self.resolution_scale > 0, "resolution_scale must be > 0")
         _require(0.2 <= self.garment_scale <= 2.0, "garment_scale must be in [0.2, 2]")
         _require(0 <= self.max_outside_fraction < 1, "max_outside_fraction in [0, 1)")
+        _require(self.max_crossings_between_garments is None
+                 or (isinstance(self.max_crossings_between_garments, int)
+                     and self.max_crossings_between_garments >= 0),
+                 "max_crossings_between_garments must be None or an int >= 0")
         _require(self.fixture_friction >= 0, "fixture_friction must be >= 0")
 
     def replace(self, **changes) -> SceneConfig:

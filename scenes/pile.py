@@ -22,6 +22,7 @@ import taichi_garment as tg
 from scenes.config import GARMENT_COUNT_RANGE, SceneConfig
 from scenes.fixtures import Fixture, build_fixture, washer_loading
 from taichi_garment.colliders import ColliderSet
+from taichi_garment.diagnostics import model_crossings
 from taichi_garment.garments import default_resolution, make_garment, material_for
 from taichi_garment.garments.mesh import GarmentMesh
 from taichi_garment.solver import SimulationDiverged
@@ -309,18 +310,31 @@ def build_pile(
             if progress:
                 progress(f"attempt {attempt}: {err}; redrawing", 0, None)
             continue
-        out = outside_fractions(config, pile.model, pile.positions())
-        if out.max() <= config.max_outside_fraction:
+        last_error = _rejection(config, pile)
+        if last_error is None:
             pile.attempts = attempt
             pile.wall_time = time.perf_counter() - start
             return pile
-        g = int(out.argmax())
-        last_error = f"garment {g} ({pile.garments[g].name}) {out[g]:.0%} outside the region"
         if progress:
             progress(f"attempt {attempt}: {last_error}; redrawing", 0, None)
     raise PileError(
         f"no acceptable {config.name} pile in {config.max_pile_attempts} attempts: {last_error}"
     )
+
+
+def _rejection(config: SceneConfig, pile: Pile) -> str | None:
+    """Why a settled pile is not accepted (a garment outside the region, garments through
+    each other), or None."""
+    out = outside_fractions(config, pile.model, pile.positions())
+    if out.max() > config.max_outside_fraction:
+        g = int(out.argmax())
+        return f"garment {g} ({pile.garments[g].name}) {out[g]:.0%} outside the region"
+    limit = config.max_crossings_between_garments
+    if limit is not None:
+        between = model_crossings(pile.model, pile.positions()).between_garments
+        if between > limit:
+            return f"{between} mesh edges pass through another garment (at most {limit})"
+    return None
 
 
 def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) -> Pile:

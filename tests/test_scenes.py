@@ -94,6 +94,33 @@ def test_same_seed_same_pile(piles, ti_cpu):
     assert np.array_equal(again.positions(), first.positions())
 
 
+def test_a_pile_with_garments_through_each_other_is_redrawn(ti_cpu, monkeypatch):
+    # The last guard of pile acceptance: the first drawn pile is reported with 3 edges
+    # through another garment; at the default limit (0) it is redrawn, with the check off
+    # it is accepted.
+    import scenes.pile as pile_module
+    from taichi_garment.diagnostics import Crossings
+
+    calls = []
+
+    def crossings(model, x, garment_enabled=None):
+        calls.append(len(calls))
+        between = 3 if len(calls) == 1 else 0
+        return Crossings(np.zeros((between, 2), np.int64), np.zeros(between, np.int64), between)
+
+    monkeypatch.setattr(pile_module, "model_crossings", crossings)
+    config = small_config("basket")
+    assert config.max_crossings_between_garments == 0
+    pile = build_pile(config, seed=5, num_garments=1, resolution=COARSE)
+    assert pile.attempts == 2 and len(calls) == 2
+    calls.clear()
+    off = build_pile(config.replace(max_crossings_between_garments=None), seed=5,
+                     num_garments=1, resolution=COARSE)
+    assert off.attempts == 1 and calls == []
+    with pytest.raises(ValueError, match="max_crossings_between_garments"):
+        config.replace(max_crossings_between_garments=-1)
+
+
 def test_observation_ids_match_visible_garments(piles):
     from scenes.observe import observation_cloud, render_scene
 
