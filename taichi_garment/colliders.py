@@ -542,35 +542,41 @@ def eval_collider(
     """
     start = coll_i[c, 0]
     count = coll_i[c, 1]
-    stack = ti.Matrix.zero(ti.f32, MAX_STACK, 4)
-    sp = 0
-    for k in range(start, start + count):
-        op = ops[k, 0]
-        arg = ops[k, 1]
-        res = vec4(0.0)
-        if op == _OP_PUSH:
-            res = eval_primitive(arg, p, prim_i, prim_f, grid)
-        elif op == _OP_SUBTRACT:
-            a = _stack_row(stack, sp - 2)
-            b = _stack_row(stack, sp - 1)
-            res = a
-            if -b[0] > a[0]:
-                res = -b
-            sp -= 2
-        else:
-            # Deepest operand first, so ties resolve to the earliest child as in numpy.
-            res = _stack_row(stack, sp - arg)
-            for m in range(1, arg):
-                cand = _stack_row(stack, sp - arg + m)
-                if (op == _OP_UNION and cand[0] < res[0]) or (
-                    op == _OP_INTERSECT and cand[0] > res[0]
-                ):
-                    res = cand
-            sp -= arg
-        for j in ti.static(range(4)):
-            stack[sp, j] = res[j]
-        sp += 1
-    return _stack_row(stack, 0)
+    result = vec4(0.0)
+    if count == 1:
+        # One primitive (most colliders): no operand stack to go through.
+        result = eval_primitive(ops[start, 1], p, prim_i, prim_f, grid)
+    else:
+        stack = ti.Matrix.zero(ti.f32, MAX_STACK, 4)
+        sp = 0
+        for k in range(start, start + count):
+            op = ops[k, 0]
+            arg = ops[k, 1]
+            res = vec4(0.0)
+            if op == _OP_PUSH:
+                res = eval_primitive(arg, p, prim_i, prim_f, grid)
+            elif op == _OP_SUBTRACT:
+                a = _stack_row(stack, sp - 2)
+                b = _stack_row(stack, sp - 1)
+                res = a
+                if -b[0] > a[0]:
+                    res = -b
+                sp -= 2
+            else:
+                # Deepest operand first, so ties resolve to the earliest child as in numpy.
+                res = _stack_row(stack, sp - arg)
+                for m in range(1, arg):
+                    cand = _stack_row(stack, sp - arg + m)
+                    if (op == _OP_UNION and cand[0] < res[0]) or (
+                        op == _OP_INTERSECT and cand[0] > res[0]
+                    ):
+                        res = cand
+                sp -= arg
+            for j in ti.static(range(4)):
+                stack[sp, j] = res[j]
+            sp += 1
+        result = _stack_row(stack, 0)
+    return result
 
 
 @ti.func
