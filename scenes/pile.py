@@ -325,13 +325,14 @@ def build_pile(
 def _rejection(config: SceneConfig, pile: Pile) -> str | None:
     """Why a settled pile is not accepted (a garment outside the region, garments through
     each other), or None."""
-    out = outside_fractions(config, pile.model, pile.positions())
+    x = pile.positions()
+    out = outside_fractions(config, pile.model, x)
     if out.max() > config.max_outside_fraction:
         g = int(out.argmax())
         return f"garment {g} ({pile.garments[g].name}) {out[g]:.0%} outside the region"
     limit = config.max_crossings_between_garments
     if limit is not None:
-        between = model_crossings(pile.model, pile.positions()).between_garments
+        between = model_crossings(pile.model, x).between_garments
         if between > limit:
             return f"{between} mesh edges pass through another garment (at most {limit})"
     return None
