@@ -344,6 +344,10 @@ def test_cached_kernel_launch_matches_plain_call(ti_cpu):
     assert launch._compiled is not None
     assert launch(1.0, x, y) == pytest.approx(56.0 + 28.0)  # cached instance, fresh scalar
     np.testing.assert_allclose(y.to_numpy(), 3 * np.arange(8))
+    z = ti.ndarray(ti.f32, shape=8)
+    assert launch(0.5, x, z) == pytest.approx(14.0)  # another ndarray: written, y untouched
+    np.testing.assert_allclose(z.to_numpy(), 0.5 * np.arange(8))
+    np.testing.assert_allclose(y.to_numpy(), 3 * np.arange(8))
 
     calls = []
 
