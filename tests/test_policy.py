@@ -402,9 +402,10 @@ def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
         kw = {k.value: models[k] for k in policy_spec(name).modules}
         return make_policy(name, rng=rng, scene=scene, **kw)
 
-    # rounds-1/2 are the full policy with another cap (covered by the rule tests).
-    names = [n for n in policy_names() if n not in ("rounds-1", "rounds-2")]
-    cfg = _small(names, step_budget=3, figures=True, out=str(tmp_path))
+    # rounds-1/2 are the full policy with another cap (covered by the rule tests), and
+    # offline is the full policy on other checkpoints (here the same tiny models).
+    names = [n for n in policy_names() if n not in ("rounds-1", "rounds-2", "offline")]
+    cfg = _small(names, step_budget=2, figures=True, out=str(tmp_path))
     report = evaluate(cfg, factory)
     res = report.results["sofa"]
     assert list(res) == names
@@ -413,7 +414,7 @@ def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
         "random"]
     for name, s in res.items():
         steps = s["episodes"][0]["steps"]
-        assert 1 <= len(steps) <= 3, name
+        assert 1 <= len(steps) <= 2, name
         assert s["retrievals"] >= (1 if steps[-1]["kind"] == "retrieve" else 0)
         assert 0.0 <= s["ci95"][0] <= s["ci95"][1] <= 1.0
     # Same pile for every policy: the first observation is shared, so the deterministic
