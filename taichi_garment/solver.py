@@ -59,15 +59,14 @@ class _Launcher:
         return result
 
     def _prepare(self, args) -> None:
-        from taichi.lang import impl
         from taichi.lang._ndarray import Ndarray
         from taichi.types import primitive_types
 
         primal = self.kernel._primal
         self._primal = primal
-        self._t_kernel = primal.compiled_kernels[primal.ensure_compiled(*args)]
-        self._prog = impl.get_runtime().prog
-        self._sync = impl.get_runtime().sync
+        compiled = primal.compiled_kernels[primal.ensure_compiled(*args)]
+        self._prog = ti.lang.impl.get_runtime().prog
+        self._sync = ti.lang.impl.get_runtime().sync
         arrays, floats, ints, templates = [], [], [], []
         slot = 0
         for pos, (meta, value) in enumerate(zip(primal.arguments, args)):
@@ -88,19 +87,17 @@ class _Launcher:
         self._templates = [(pos, args[pos]) for pos in templates]
         self._ret = primal.return_type
         self._data = self._prog.compile_kernel(
-            self._prog.config(), self._prog.get_device_caps(), self._t_kernel
+            self._prog.config(), self._prog.get_device_caps(), compiled
         )
-        self._compiled = self._t_kernel
+        self._compiled = compiled
 
     def _launch(self, args):
-        from taichi.lang import impl
-
-        if impl.get_runtime().prog is not self._prog or any(
+        if ti.lang.impl.get_runtime().prog is not self._prog or any(
             args[pos] is not value and args[pos] != value for pos, value in self._templates
         ):  # a new Taichi runtime, or another compiled instance: start again
             self._compiled = None
             return self(*args)
-        ctx = self._t_kernel.make_launch_context()  # one per launch: Taichi consumes it
+        ctx = self._compiled.make_launch_context()  # one per launch: Taichi consumes it
         for slot, pos in self._arrays:
             ctx.set_arg_ndarray((slot,), args[pos].arr)
         for slot, pos in self._floats:
