@@ -10,7 +10,8 @@ snapshot of it (restored before each). Printed per scene: particles, wall s and 
 per attempt (min / median), their ratio (1.0 is real time), neighbour-list builds per frame,
 dropped contact candidates, edge-triangle crossings (diagnostics.model_crossings) in the
 settled pile and after each attempt, and with ``--profile`` the share of kernel time per
-group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times).
+group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times)
+with the kernel time of one substep and of one neighbour-list build.
 Progress goes to stderr.
 """
 
@@ -25,8 +26,8 @@ import time
 import numpy as np
 
 
-def _kernel_shares() -> dict[str, float]:
-    """Kernel time per group since the last call (fractions), from Taichi's profiler."""
+def _kernel_seconds() -> dict[str, float]:
+    """Kernel time per group (s) since the last call, from Taichi's profiler."""
     import taichi as ti
 
     prog = ti.lang.impl.get_runtime().prog
@@ -41,8 +42,7 @@ def _kernel_shares() -> dict[str, float]:
         )  # fmt: skip
         totals[group] = totals.get(group, 0.0) + record.kernel_time
     ti.profiler.clear_kernel_profiler_info()
-    whole = sum(totals.values()) or 1.0
-    return {k: v / whole for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}
+    return {k: v / 1e3 for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}  # ms -> s
 
 
 def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
@@ -62,9 +62,9 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
     rng = np.random.default_rng(seed)
     points = obs.points[rng.choice(len(obs.points), size=attempts, replace=False)]
     rows = []
-    shares = None
+    shares = costs = None
     if profile:
-        _kernel_shares()  # drop the pile build's records
+        _kernel_seconds()  # drop the pile build's records
     for k, point in enumerate(points):
         env.restore(snap)
         builds0 = solver.neighbor_builds
@@ -75,6 +75,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
         after = model_crossings(model, pile.positions(), pile.control.garment_enabled)
         rows.append(dict(
             wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
+            builds=solver.neighbor_builds - builds0, substeps=frames * solver.config.substeps,
             builds_per_frame=(solver.neighbor_builds - builds0) / frames,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
         ))  # fmt: skip
@@ -82,7 +83,16 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
             f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, {out.reason.value}, "
             f"{after.count} crossings after")
     if profile:
-        shares = _kernel_shares()
+        seconds = _kernel_seconds()
+        whole = sum(seconds.values()) or 1.0
+        shares = {k: v / whole for k, v in seconds.items()}
+        # What one substep and one build cost on this machine: the floor under any
+        # rebuild rule (substeps) and what a rebuild rule saves per build avoided.
+        costs = dict(
+            substep_ms=1e3 * seconds.get("substep", 0.0) / sum(r["substeps"] for r in rows),
+            build_ms=1e3 * seconds.get("build_neighbors", 0.0)
+            / max(1, sum(r["builds"] for r in rows)),
+        )
     walls = [r["wall_s"] for r in rows]
     sims = [r["sim_s"] for r in rows]
     return dict(
@@ -95,7 +105,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
         longest_neighbor_list=solver.stats.longest_list,
         crossings_before=before.count, crossings_between_garments_before=before.between_garments,
         crossings_after=[r["crossings_after"] for r in rows],
-        outcomes=[r["outcome"] for r in rows], kernel_time_share=shares,
+        outcomes=[r["outcome"] for r in rows], kernel_time_share=shares, kernel_ms=costs,
     )  # fmt: skip
 
 
@@ -135,7 +145,9 @@ def main(argv=None) -> int:
               f"{r['crossings_after']}")
         if r["kernel_time_share"]:
             print("        kernel time: " + ", ".join(
-                f"{k} {v:.0%}" for k, v in r["kernel_time_share"].items()))
+                f"{k} {v:.0%}" for k, v in r["kernel_time_share"].items())
+                + f"; {r['kernel_ms']['substep_ms']:.2f} ms per substep, "
+                f"{r['kernel_ms']['build_ms']:.2f} ms per build")
     return 0
 
 
