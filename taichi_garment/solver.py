@@ -162,7 +162,9 @@ class SolverConfig:
     # 40 x 1, not 10 x 2 (Macklin et al.'s small steps): at 10 x 2 each of the 9 garment
     # categories dropped at 90 deg on a plane ended with 43-272 crossing edges (a
     # particle moved through another layer within one substep), at 40 x 1 with none, for
-    # about the same cost per simulated second (builds, not substeps, dominated).
+    # about the same cost per simulated second when builds dominated. Now substeps are
+    # 59-73 % of a retrieval's kernel time, and 20 x 1 or 10 x 2 let garments pass
+    # through each other under a pull (README "Benchmarks").
     substeps: int = 40
     iterations: int = 1
     cloth_contact: bool = True
