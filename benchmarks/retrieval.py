@@ -26,8 +26,8 @@ import time
 import numpy as np
 
 
-def _kernel_seconds() -> dict[str, float]:
-    """Kernel time per group (s) since the last call, from Taichi's profiler."""
+def _kernel_ms() -> dict[str, float]:
+    """Kernel time per group (ms) since the last call, from Taichi's profiler."""
     import taichi as ti
 
     prog = ti.lang.impl.get_runtime().prog
@@ -42,7 +42,7 @@ def _kernel_seconds() -> dict[str, float]:
         )  # fmt: skip
         totals[group] = totals.get(group, 0.0) + record.kernel_time
     ti.profiler.clear_kernel_profiler_info()
-    return {k: v / 1e3 for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}  # ms -> s
+    return dict(sorted(totals.items(), key=lambda kv: -kv[1]))
 
 
 def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
@@ -64,7 +64,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
     rows = []
     shares = costs = None
     if profile:
-        _kernel_seconds()  # drop the pile build's records
+        _kernel_ms()  # drop the pile build's records
     for k, point in enumerate(points):
         env.restore(snap)
         builds0 = solver.neighbor_builds
@@ -73,25 +73,25 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
         wall = time.perf_counter() - start
         frames = max(1, round(out.sim_time / FRAME_DT))
         after = model_crossings(model, pile.positions(), pile.control.garment_enabled)
+        builds = solver.neighbor_builds - builds0
         rows.append(dict(
             wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
-            builds=solver.neighbor_builds - builds0, substeps=frames * solver.config.substeps,
-            builds_per_frame=(solver.neighbor_builds - builds0) / frames,
+            builds=builds, substeps=frames * solver.config.substeps,
+            builds_per_frame=builds / frames,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
             f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, {out.reason.value}, "
             f"{after.count} crossings after")
     if profile:
-        seconds = _kernel_seconds()
-        whole = sum(seconds.values()) or 1.0
-        shares = {k: v / whole for k, v in seconds.items()}
+        ms = _kernel_ms()
+        whole = sum(ms.values()) or 1.0
+        shares = {k: v / whole for k, v in ms.items()}
         # What one substep and one build cost on this machine: the floor under any
         # rebuild rule (substeps) and what a rebuild rule saves per build avoided.
         costs = dict(
-            substep_ms=1e3 * seconds.get("substep", 0.0) / sum(r["substeps"] for r in rows),
-            build_ms=1e3 * seconds.get("build_neighbors", 0.0)
-            / max(1, sum(r["builds"] for r in rows)),
+            substep_ms=ms.get("substep", 0.0) / sum(r["substeps"] for r in rows),
+            build_ms=ms.get("build_neighbors", 0.0) / max(1, sum(r["builds"] for r in rows)),
         )
     walls = [r["wall_s"] for r in rows]
     sims = [r["sim_s"] for r in rows]

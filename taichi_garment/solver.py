@@ -65,8 +65,8 @@ class _Launcher:
         primal = self.kernel._primal
         self._primal = primal
         compiled = primal.compiled_kernels[primal.ensure_compiled(*args)]
-        self._prog = ti.lang.impl.get_runtime().prog
-        self._sync = ti.lang.impl.get_runtime().sync
+        runtime = ti.lang.impl.get_runtime()
+        self._prog, self._sync = runtime.prog, runtime.sync
         arrays, floats, ints, templates = [], [], [], []
         slot = 0
         for pos, (meta, value) in enumerate(zip(primal.arguments, args)):
