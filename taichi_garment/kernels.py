@@ -139,11 +139,18 @@ def _project_spring(
 @ti.func
 def _gather_contact(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(),
+    nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(), read,
 ):
     """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
     the number of contacts; a pair's contact distance is :func:`_pair_distance`, its
-    friction coefficients the geometric means."""
+    friction coefficients the geometric means.
+
+    Each pair's correction is divided by the larger of its two particles' contact counts
+    in the previous pass (``contacts[read]`` (2, N), see :func:`_contact_pass`), so i and
+    j move by equal and opposite momenta. Dividing each particle's sum by its own count
+    (the usual averaged Jacobi) breaks that: a particle with one contact pushed one with
+    ten ten times harder than it was pushed back, and garments gained momentum from
+    nothing (a scarf alone on a plane kept 12 m/s RMS, a settled pile boiled)."""
     dx = vec3(0.0)
     count = 0
     wi = w[i]
@@ -173,7 +180,8 @@ def _gather_contact(
                 if slip2 > limit * limit:
                     mu_k = pi[PROP_MU_K] * pj[PROP_MU_K]
                     scale = ti.min(1.0, mu_k * pen / ti.sqrt(slip2))
-                dx += (wi / (wi + w[j])) * (pen * n - scale * rel_t)
+                share = wi / ((wi + w[j]) * ti.max(contacts[read, i], contacts[read, j], 1))
+                dx += share * (pen * n - scale * rel_t)
                 count += 1
     return dx, count
 
@@ -679,12 +687,18 @@ def _finish_particle(
 @ti.func
 def _contact_pass(
     x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
-    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), relaxation,
+    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(),
+    read, relaxation,
 ):
-    """Averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase."""
+    """Pair-averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase.
+
+    The averages use the counts of the pass before (row ``read`` of ``contacts``); this
+    pass writes its own to the other row. Counting first would take another pass over
+    every neighbour list, and a barrier, per contact pass."""
     for i in x:
-        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count)
-        dx[i] = corr * (relaxation / ti.max(count, 1))
+        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count, contacts, read)
+        dx[i] = corr * relaxation
+        contacts[1 - read, i] = count
 
 
 @ti.kernel
@@ -711,6 +725,7 @@ def substep_colored(
     color_offsets: IArr,
     nbr: IArr2,
     nbr_count: IArr,
+    contacts: IArr2,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -725,6 +740,7 @@ def substep_colored(
     h: ti.f32,
     inv_h: ti.f32,
     relaxation: ti.f32,
+    read: ti.i32,
 ):
     """One XPBD substep of h seconds, fused into one launch (the many-thread schedule):
 
@@ -752,7 +768,8 @@ def substep_colored(
         for i in x:
             _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         if ti.static(it >= contact_from):
-            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, relaxation)
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, contacts,
+                          (read + it - contact_from) % 2, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
                          ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
@@ -761,11 +778,14 @@ def substep_colored(
 @ti.func
 def _contact_correction(
     i, x_seen: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(), relaxation,
+    nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(), read, relaxation,
 ):
-    """Averaged Jacobi contact correction (m) of particle i against positions ``x_seen``."""
-    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count)
-    return corr * (relaxation / ti.max(count, 1))
+    """Pair-averaged Jacobi contact correction (m) of particle i against positions
+    ``x_seen``, its count of contacts written to ``contacts[1 - read, i]`` (see
+    :func:`_contact_pass`)."""
+    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count, contacts, read)
+    contacts[1 - read, i] = count
+    return corr * relaxation
 
 
 @ti.kernel
@@ -791,6 +811,7 @@ def substep_partitioned(
     blocks: IVec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
+    contacts: IArr2,
     x_build: Vec3Arr,
     spread: IArr,
     spread_starts: IArr,
@@ -809,6 +830,7 @@ def substep_partitioned(
     h: ti.f32,
     inv_h: ti.f32,
     relaxation: ti.f32,
+    read: ti.i32,
     margin: ti.f32,
     contact: ti.f32,
 ) -> ti.f32:
@@ -843,8 +865,9 @@ def substep_partitioned(
                     _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset,
                              handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
-                    x[i] = x[i] + _contact_correction(i, x_seen, x_prev, w, props, nbr,
-                                                      nbr_count, relaxation)
+                    x[i] = x[i] + _contact_correction(
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        (read + it - 1 - contact_from) % 2, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
             for i in range(blocks[b][0], blocks[b + 1][0]):
@@ -868,8 +891,9 @@ def substep_partitioned(
                 i = spread[k]
                 corr = vec3(0.0)
                 if ti.static(contact_from < iterations):
-                    corr = _contact_correction(i, x_seen, x_prev, w, props, nbr, nbr_count,
-                                               relaxation)
+                    corr = _contact_correction(
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        (read + iterations - 1 - contact_from) % 2, relaxation)
                 _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
                                  w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
                                  num_colliders, inv_h)

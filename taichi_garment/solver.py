@@ -207,6 +207,7 @@ class Snapshot:
     velocities: np.ndarray  # (N,3) float32 m/s
     control: dict
     step_count: int
+    contact_counts: np.ndarray | None = None  # (N,) int32: contacts per particle, last pass
 
 
 class Solver:
@@ -233,6 +234,13 @@ class Solver:
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
+        # Each particle's contact count in the last contact pass (row ``_read``) and the
+        # pass now running (the other row), see kernels._gather_contact; they belong to
+        # one State (``_counts_of``) and go into its snapshots.
+        self._contacts = ti.ndarray(ti.i32, shape=(2, n))
+        self._contacts.fill(0)
+        self._read = 0
+        self._counts_of = None
         self._own_count = ti.ndarray(ti.i32, shape=n)
         self._longest = ti.ndarray(ti.i32, shape=1)
         spread, spread_starts = spread_blocks(model.data)
@@ -310,6 +318,10 @@ class Solver:
         partitioned = self.schedule is SpringSchedule.PARTITIONED
         tether = control.tether_d if cfg.long_range_attachments else control.no_tether_d
         contact = 2.0 * model.max_contact_radius
+        contact_passes = cfg.iterations - contact_from
+        if self._counts_of != id(state_out):
+            self._contacts.fill(0)
+            self._read, self._counts_of = 0, id(state_out)
         excess = 0.0
         for sub in range(cfg.substeps):
             if cfg.cloth_contact:
@@ -331,10 +343,10 @@ class Solver:
                     self._dx, self._lam, self._props, control.enabled_d, control.attach_d,
                     control.attach_offset_d, control.handle_d, tether,
                     control.tether_length_d, self._pairs, self._params,
-                    self._blocks, self._nbr, self._nbr_count, self._x_build,
+                    self._blocks, self._nbr, self._nbr_count, self._contacts, self._x_build,
                     self._spread, self._spread_starts, self._boxes,
                     *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
-                    cfg.contact_relaxation, cfg.contact_margin, contact,
+                    cfg.contact_relaxation, self._read, cfg.contact_margin, contact,
                 )  # fmt: skip
             else:
                 self._substep_colored(
@@ -343,9 +355,11 @@ class Solver:
                     control.enabled_d, control.attach_d, control.attach_offset_d,
                     control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
                     model.spring_params_d, model.color_offsets_d,
-                    self._nbr, self._nbr_count, *colliders.args, colliders.num_colliders,
-                    alpha, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
+                    self._nbr, self._nbr_count, self._contacts, *colliders.args,
+                    colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
+                    cfg.contact_relaxation, self._read,
                 )  # fmt: skip
+            self._read = (self._read + contact_passes) % 2
         self.step_count += 1
         if cfg.check_divergence:
             self._check_divergence(state_out, control)
@@ -410,7 +424,12 @@ class Solver:
     # ------------------------------------------------------------------------------------
     def snapshot(self, state: State, control: Control) -> Snapshot:
         """Copy out everything that determines the future of ``state`` under ``control``."""
-        return Snapshot(state.positions(), state.velocities(), control.snapshot(), self.step_count)
+        if self._counts_of == id(state):
+            counts = self._contacts.to_numpy()[self._read]
+        else:
+            counts = np.zeros(self.model.num_particles, np.int32)
+        return Snapshot(state.positions(), state.velocities(), control.snapshot(),
+                        self.step_count, counts)
 
     def restore(self, snap: Snapshot, state: State, control: Control) -> None:
         state.set_positions(snap.positions)
@@ -418,6 +437,11 @@ class Solver:
         control.restore(snap.control)
         self.step_count = snap.step_count
         self._built_for = None
+        counts = np.zeros((2, self.model.num_particles), np.int32)
+        if snap.contact_counts is not None:
+            counts[0] = snap.contact_counts
+        self._contacts.from_numpy(counts)
+        self._read, self._counts_of = 0, id(state)
 
 
 #: Neighbour slots per particle to start with; rows grow when a list needs more.

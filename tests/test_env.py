@@ -121,8 +121,11 @@ def test_wide_grasp_drags_the_neighbour_out(ti_cpu):
     )
     env = GarmentPileEnv(wide, seed=3, garments=2, resolution=0.04, categories=SMALL)
     obs = env.reset()
-    centre = obs.points.mean(axis=0)
-    out = env.retrieve(obs.points[np.argmin(np.linalg.norm(obs.points - centre, axis=1))])
+    # The visible point of one garment nearest the other: a 19 cm grasp takes both.
+    a, b = (obs.points[obs.garment_ids == g] for g in env.garments_left_ids)
+    gap = np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
+    assert gap.min() < 0.1
+    out = env.retrieve(a[np.argmin(gap)])
     assert len(out.held) == 2  # both garments came along
     assert out.reason is OutcomeReason.OTHERS_DRAGGED_OUT and out.moved_out
 
@@ -210,12 +213,24 @@ def test_support_relation_uses_the_scene_parameters(env, start):
 
     snap, _ = start
     env.restore(snap)
+    # Drop the second garment onto the middle of the first (wherever the seed put it).
+    pile = env.pile
+    first, second = (pile.model.garment_slice(g) for g in env.garments_left_ids)
+    x, v = pile.state.positions(), pile.state.velocities()
+    x[second] += (np.append(x[first, :2].mean(axis=0) - x[second, :2].mean(axis=0),
+                            x[first, 2].max() + 0.03 - x[second, 2].min()))
+    v[second] = 0.0
+    pile.state.set_positions(x)
+    pile.state.set_velocities(v)
+    for _ in range(60):
+        pile.solver.step(pile.state, pile.state, pile.control, 1.0 / 60.0)
     rel = env.support_relation()
     assert set(rel) == set(env.garments_left_ids)
-    assert any(rel.values())  # the second garment was dropped onto the first
+    assert any(rel.values())
     config = env.config
     try:
         env.config = config.replace(support=SupportConfig(min_area=1.0))  # 1 m^2: never
         assert not any(env.support_relation().values())
     finally:
         env.config = config
+        env.restore(snap)
