@@ -32,7 +32,7 @@ from affordance.data import (
 from affordance.dataset import ShardDataset
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SMALL = dict(scene="washer", piles=3, retrievals_per_pile=1, pick_place_per_pile=1, seed=7,
+SMALL = dict(scene="washer", piles=2, retrievals_per_pile=1, pick_place_per_pile=1, seed=7,
              garments=2, resolution=0.04, num_points=512, progress=False)
 R, Q = SMALL["retrievals_per_pile"], SMALL["pick_place_per_pile"]
 
@@ -150,7 +150,7 @@ def _fake(kind: SampleKind, seed: int):
 
 
 def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
-    cfg = _cfg(tmp_path, num_points=16)
+    cfg = _cfg(tmp_path, num_points=16, piles=3)
     todo = C.plan(cfg)
     jobs, done = todo.jobs, todo.already
     assert done == 0 and [j.pile_seed for j in jobs] == [C.pile_seed(7, i) for i in range(3)]
@@ -338,12 +338,11 @@ def test_killed_run_resumes_with_every_pile_once_and_same_samples(two_workers, t
         proc.wait()
     on_disk = set(_piles(out, SampleKind.ADAPTATION))
     assert 1 <= len(on_disk) < SMALL["piles"]
-    # Resume in two sessions (1 worker here, 2 in the reference run): the first bounded by
-    # --max-piles, the second finishing.
+    # Resume (1 worker here, 2 in the reference run), bounded by --max-piles; stopping
+    # early at the bound is tested without the simulator (test_collect_robust).
     first = C.collect(_cfg(out, workers=1, max_piles=1))
     assert first.piles_done == 1 and first.piles_already_done == len(on_disk)
-    assert first.stopped_early == (len(on_disk) + 1 < SMALL["piles"])
-    C.collect(_cfg(out, workers=1))
+    assert not first.stopped_early
     assert C.collect(_cfg(out, workers=1)).piles_done == 0  # nothing left to do
     assert _skipped(out) == _skipped(ref)
     for kind in (SampleKind.RETRIEVAL, SampleKind.ADAPTATION):

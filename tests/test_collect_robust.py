@@ -83,6 +83,16 @@ def test_piles_counts_accepted_piles_and_replaces_rejected_ones(tmp_path, fake_p
     assert calls == [] and again.piles_done == 0 and again.piles_already_done == 3
 
 
+def test_max_piles_stops_early_and_a_rerun_goes_on(tmp_path, fake_piles):
+    _, calls = fake_piles
+    out = tmp_path / "run"
+    first = C.collect(_cfg(out, max_piles=1))
+    assert (first.piles_done, first.stopped_early) == (1, True)
+    second = C.collect(_cfg(out, max_piles=5))
+    assert (second.piles_done, second.piles_already_done, second.stopped_early) == (2, 1, False)
+    assert calls == [0, 1, 2] and _accepted(out) == sorted(C.pile_seed(7, i) for i in range(3))
+
+
 def test_seed_stream_runs_out_when_every_pile_is_rejected(tmp_path, fake_piles):
     behaviour, _ = fake_piles
     behaviour.update({i: "reject" for i in range(100)})

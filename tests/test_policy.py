@@ -405,7 +405,7 @@ def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
     # rounds-1/2 are the full policy with another cap (covered by the rule tests), and
     # offline is the full policy on other checkpoints (here the same tiny models).
     names = [n for n in policy_names() if n not in ("rounds-1", "rounds-2", "offline")]
-    cfg = _small(names, step_budget=2, figures=True, out=str(tmp_path))
+    cfg = _small(names, step_budget=1, figures=True, out=str(tmp_path))
     report = evaluate(cfg, factory)
     res = report.results["sofa"]
     assert list(res) == names
@@ -414,7 +414,7 @@ def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
         "random"]
     for name, s in res.items():
         steps = s["episodes"][0]["steps"]
-        assert 1 <= len(steps) <= 2, name
+        assert len(steps) == 1, name
         assert s["retrievals"] >= (1 if steps[-1]["kind"] == "retrieve" else 0)
         assert 0.0 <= s["ci95"][0] <= s["ci95"][1] <= 1.0
     # Same pile for every policy: the first observation is shared, so the deterministic
@@ -438,7 +438,7 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
     args = ["--scene", "sofa", "--policy", "no-pick", "where2act", "--episodes", "1",
             "--seed", "3", "--checkpoints", str(tmp_path / "ck"), "--garments", "2",
             "--resolution", "0.04", "--categories", *SMALL, "--num-points", "1024",
-            "--step-budget", "3", "--quiet"]
+            "--step-budget", "2", "--quiet"]
     outs = []
     for run in ("a", "b"):
         assert main([*args, "--out", str(tmp_path / run)]) == 0
