@@ -32,8 +32,10 @@ from affordance.data import (
 from affordance.dataset import ShardDataset
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# No snapshot chain (one retrieval per pile; the chain has its own test): a retrieval of
+# these small piles costs ~15 s here.
 SMALL = dict(scene="washer", piles=2, retrievals_per_pile=1, pick_place_per_pile=1, seed=7,
-             garments=2, resolution=0.04, num_points=512, progress=False)
+             garments=2, resolution=0.04, num_points=512, progress=False, chain=False)
 R, Q = SMALL["retrievals_per_pile"], SMALL["pick_place_per_pile"]
 
 
@@ -321,8 +323,9 @@ def test_killed_run_resumes_with_every_pile_once_and_same_samples(two_workers, t
     cmd = [sys.executable, "-m", "affordance.collect", "--out", str(out), "--workers", "1",
            "--no-progress"]
     for k, v in SMALL.items():
-        if k != "progress":
+        if k not in ("progress", "chain"):
             cmd += [f"--{k.replace('_', '-')}", str(v)]
+    cmd += [] if SMALL["chain"] else ["--no-chain"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     manifest = out / "adaptation" / "manifest.json"
