@@ -176,7 +176,7 @@ def test_resume_plan_redoes_only_the_missing_kinds(tmp_path):
     with pytest.raises(C.CollectError, match="other settings"):
         CS.Sink(_cfg(tmp_path, num_points=16, retrievals_per_pile=5))
     with pytest.raises(C.CollectError, match="other settings"):
-        CS.Sink(_cfg(tmp_path, num_points=16, chain=False))
+        CS.Sink(_cfg(tmp_path, num_points=16, chain=not SMALL["chain"]))
 
 
 def test_pick_pass_config(tmp_path):
