@@ -237,8 +237,7 @@ class Solver:
         # Each particle's contact count in the last contact pass (row ``_read``) and the
         # pass now running (the other row), see kernels._gather_contact; they belong to
         # one State (``_counts_of``) and go into its snapshots.
-        self._contacts = ti.ndarray(ti.i32, shape=(2, n))
-        self._contacts.fill(0)
+        self._contacts = ti.ndarray(ti.i32, shape=(2, n))  # zeroed by the first step
         self._read = 0
         self._counts_of = None
         self._own_count = ti.ndarray(ti.i32, shape=n)

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from physics_helpers import run
 
 from scenes.config import BoxRegion, get_scene
 from scenes.env import ActionKind, GarmentPileEnv, OutcomeReason
@@ -222,8 +223,7 @@ def test_support_relation_uses_the_scene_parameters(env, start):
     v[second] = 0.0
     pile.state.set_positions(x)
     pile.state.set_velocities(v)
-    for _ in range(60):
-        pile.solver.step(pile.state, pile.state, pile.control, 1.0 / 60.0)
+    run(pile.solver, pile.state, pile.control, 60)
     rel = env.support_relation()
     assert set(rel) == set(env.garments_left_ids)
     assert any(rel.values())
