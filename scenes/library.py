@@ -125,6 +125,11 @@ def basket() -> SceneConfig:
             target_region=BoxRegion(lo=(0.55, -0.45, -0.01), hi=(1.25, 0.45, 1.3)),
         ),
         fixture_friction=0.5,
-        garment_scale=0.8,
+        # At 0.8 a dress, trousers or scarf often hung over the rim: seeds 0-6 needed 2-6
+        # pile attempts and seed 7 had none acceptable in 14. At 0.7 seeds 0-9 need 1-4,
+        # and seed 5 needs 7 (dress and trousers still overhang), hence 10 attempts
+        # (README "Scenes").
+        garment_scale=0.7,
         max_outside_fraction=0.03,
+        max_pile_attempts=10,
     )
