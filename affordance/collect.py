@@ -4,8 +4,8 @@ CLI::
 
     python -m affordance.collect --scene washer|sofa|basket --out DIR --piles P
         [--retrievals-per-pile R] [--pick-place-per-pile Q] [--workers W]
-        [--backend local|ray] [--address ADDR] [--seed S] [--garments K] [--resolution M]
-        [--no-chain] [--place-checkpoint PLACE.pt]
+        [--backend local|ray] [--address ADDR] [--seed S] [--garments K]
+        [--resolution M | --resolution-scale X] [--no-chain] [--place-checkpoint PLACE.pt]
 
 For pile ``i`` of ``P`` the pile seed is :func:`pile_seed` ``(seed, i)``. The pile is built
 (``env.reset``), observed and snapshotted; then ``R`` random visible points are each tried
@@ -198,7 +198,8 @@ def plan(cfg: CollectConfig, sink: Sink | None = None) -> PilePlan:
             scene=cfg.scene, index=i, pile_seed=s,
             retrievals=cfg.retrievals_per_pile if SampleKind.RETRIEVAL in need else 0,
             pick_places=cfg.pick_place_per_pile if SampleKind.ADAPTATION in need else 0,
-            garments=cfg.garments, resolution=cfg.resolution, categories=cfg.categories,
+            garments=cfg.garments, resolution=cfg.resolution,
+            resolution_scale=cfg.resolution_scale, categories=cfg.categories,
             num_points=cfg.num_points, arch=cfg.arch, chain=cfg.chain,
             place_checkpoint=cfg.place_checkpoint))
     else:
@@ -337,7 +338,7 @@ def config_from_args(a: argparse.Namespace) -> CollectConfig:
         retrievals_per_pile=a.retrievals_per_pile,
         pick_place_per_pile=a.pick_place_per_pile, workers=a.workers or None,
         backend=a.backend, address=a.address, seed=a.seed, garments=a.garments,
-        resolution=a.resolution,
+        resolution=a.resolution, resolution_scale=a.resolution_scale,
         categories=tuple(a.categories) if a.categories else None,
         num_points=a.num_points, arch=a.arch, threads_per_worker=a.threads_per_worker,
         max_piles=a.max_piles, chain=not a.no_chain, place_checkpoint=a.place_checkpoint,

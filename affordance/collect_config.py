@@ -17,7 +17,7 @@ from scenes.config import (
     GARMENT_COUNT_RANGE,
     MIN_OBSERVATION_POINTS,
     OBSERVATION_POINTS,
-    RESOLUTION_RANGE_M,
+    resolution_problem,
 )
 
 from .data import SampleKind
@@ -56,6 +56,7 @@ class CollectConfig:
     seed: int = 0
     garments: int | None = None
     resolution: float | None = None
+    resolution_scale: float | None = None  # None: the scene's own
     categories: tuple[str, ...] | None = None
     num_points: int = OBSERVATION_POINTS
     arch: str = DEFAULT_ARCH
@@ -89,10 +90,9 @@ class CollectConfig:
         g_lo, g_hi = GARMENT_COUNT_RANGE
         if self.garments is not None and not g_lo <= self.garments <= g_hi:
             raise CollectError(f"--garments must be in [{g_lo}, {g_hi}], got {self.garments}")
-        r_lo, r_hi = RESOLUTION_RANGE_M
-        if self.resolution is not None and not r_lo <= self.resolution <= r_hi:
-            raise CollectError(f"--resolution must be in [{r_lo:g}, {r_hi:g}] m, "
-                               f"got {self.resolution}")
+        problem = resolution_problem(self.resolution, self.resolution_scale)
+        if problem:
+            raise CollectError(problem)
         if self.categories is not None:
             from taichi_garment.garments import GarmentCategory
 
@@ -139,7 +139,10 @@ class CollectConfig:
                 "num_points": self.num_points,
                 "retrievals_per_pile": self.retrievals_per_pile,
                 "pick_place_per_pile": self.pick_place_per_pile, "chain": self.chain,
-                "place_checkpoint": _file_id(self.place_checkpoint)}
+                "place_checkpoint": _file_id(self.place_checkpoint),
+                # Only when given, so that runs from before the flag still resume.
+                **({"resolution_scale": self.resolution_scale}
+                   if self.resolution_scale is not None else {})}
 
 
 def _file_id(path: str | None) -> str | None:

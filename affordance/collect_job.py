@@ -112,6 +112,12 @@ class PileJob:
     threads: int | None = None
     chain: bool = True
     place_checkpoint: str | None = None
+    resolution_scale: float | None = None
+
+    def env_key(self) -> tuple:
+        """The settings of the env a worker keeps for this job."""
+        return (self.scene, self.garments, self.resolution, self.resolution_scale,
+                self.categories, self.num_points)
 
 
 @dataclasses.dataclass
@@ -150,12 +156,14 @@ def init_runtime(arch: str, threads: int | None) -> None:
 def _env_for(job: PileJob):
     from scenes.env import GarmentPileEnv
 
-    key = (job.scene, job.garments, job.resolution, job.categories, job.num_points)
+    key = job.env_key()
     if key not in _ENVS:
         init_runtime(job.arch, job.threads)
         _ENVS[key] = GarmentPileEnv(job.scene, garments=job.garments,
-                                    resolution=job.resolution, categories=job.categories,
-                                    arch=job.arch, num_points=job.num_points)
+                                    resolution=job.resolution,
+                                    resolution_scale=job.resolution_scale,
+                                    categories=job.categories, arch=job.arch,
+                                    num_points=job.num_points)
     return _ENVS[key]
 
 
@@ -306,5 +314,4 @@ def collect_pile_retried(job: PileJob) -> PileResult:
 
 
 def _drop_env(job: PileJob) -> None:
-    key = (job.scene, job.garments, job.resolution, job.categories, job.num_points)
-    _ENVS.pop(key, None)
+    _ENVS.pop(job.env_key(), None)

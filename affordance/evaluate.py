@@ -4,7 +4,8 @@ CLI::
 
     python -m affordance.evaluate --scene washer|sofa|basket|all --policy NAME [NAME ...]
         --episodes E --seed S [--checkpoints DIR] [--out renders/eval] [--garments K]
-        [--resolution M] [--held-out-category NAME | --novel-shapes] [--figures]
+        [--resolution M | --resolution-scale X] [--held-out-category NAME | --novel-shapes]
+        [--figures]
 
 Pile seeds. Episode ``i`` of a run with seed ``S`` evaluates pile ``10**6 + S*1000 + i``
 (``--novel-shapes``: ``2*10**6 + S*1000 + i``), with ``0 <= S < 1000`` and ``E <= 1000``, so
@@ -175,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = EvalConfig(
             scenes=tuple(a.scene), policies=tuple(a.policy), episodes=a.episodes, seed=a.seed,
             checkpoints=a.checkpoints, out=str(a.out), garments=a.garments,
-            resolution=a.resolution,
+            resolution=a.resolution, resolution_scale=a.resolution_scale,
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,

@@ -39,6 +39,7 @@ class OnlineConfig:
     failures_per_batch, offline_per_batch: batch composition.
     buffer_size: most recent failures kept.
     garments, resolution: pile size and garment edge length (m) of the online piles.
+    resolution_scale: each category's default edge length times this (None: the scene's).
     seed: seeds the online piles and the batch sampling.
     """
 
@@ -51,6 +52,7 @@ class OnlineConfig:
     buffer_size: int = 10_000
     garments: int | None = None
     resolution: float | None = None
+    resolution_scale: float | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -61,6 +63,11 @@ class OnlineConfig:
             raise ValueError("batch composition must be >= 0")
         if self.failures_per_batch + self.offline_per_batch == 0:
             raise ValueError("a batch needs failures or offline samples")
+        from scenes.config import resolution_problem
+
+        problem = resolution_problem(self.resolution, self.resolution_scale)
+        if problem:
+            raise ValueError(problem)
 
 
 @dataclasses.dataclass
@@ -131,7 +138,8 @@ def online_train(
 
     model, meta = load_checkpoint(model_path, kind=ModuleKind.RETRIEVAL)
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-    env = env or GarmentPileEnv(cfg.scene, garments=cfg.garments, resolution=cfg.resolution)
+    env = env or GarmentPileEnv(cfg.scene, garments=cfg.garments, resolution=cfg.resolution,
+                                resolution_scale=cfg.resolution_scale)
     rng = np.random.default_rng(cfg.seed)
     buffer = HardBuffer(cfg.buffer_size)
     history: list[dict] = []

@@ -726,7 +726,8 @@ def _main_online(a, cfg: TrainConfig) -> int:
         raise TrainError("--online needs --scene and --init-from (an offline checkpoint)")
     online = OnlineConfig(scene=a.scene, rounds=a.online_rounds,
                           episodes_per_round=a.online_episodes, steps_per_round=a.online_steps,
-                          garments=a.garments, resolution=a.resolution, seed=a.seed)
+                          garments=a.garments, resolution=a.resolution,
+                          resolution_scale=a.resolution_scale, seed=a.seed)
     offline = ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.TRAIN,
                            val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene)
     held_out = (ShardDataset(cfg.data, kind=cfg.module, split=DataSplit.VAL,

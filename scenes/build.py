@@ -300,6 +300,8 @@ def _build(args, stage) -> int:
     except (RuntimeError, ValueError) as err:
         return fail(str(err))
     cfg = get_scene(args.scene)
+    if args.resolution_scale is not None:
+        cfg = cfg.replace(resolution_scale=args.resolution_scale)
     note_first_compile()
     bar, progress = pile_progress(f"building {args.scene} pile")
     try:

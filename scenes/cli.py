@@ -25,6 +25,7 @@ from scenes.config import (
     MIN_OBSERVATION_POINTS,
     OBSERVATION_POINTS,
     RESOLUTION_RANGE_M,
+    RESOLUTION_SCALE_RANGE,
 )
 from taichi_garment.validation import (
     ArgumentParser,
@@ -48,6 +49,7 @@ __all__ = [
     "GARMENT_COUNT_RANGE",
     "OBSERVATION_POINTS",
     "RESOLUTION_RANGE_M",
+    "RESOLUTION_SCALE_RANGE",
     "CliError",
     "CommandParser",
     "OutputStage",
@@ -166,11 +168,18 @@ def add_garments_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def add_resolution_argument(parser: argparse.ArgumentParser) -> None:
-    """``--resolution``: garment edge length (m) in :data:`RESOLUTION_RANGE_M`."""
-    parser.add_argument(
+    """``--resolution``: garment edge length (m) in :data:`RESOLUTION_RANGE_M`, or
+    ``--resolution-scale``: a multiple of each category's default edge length in
+    :data:`RESOLUTION_SCALE_RANGE` (one or the other; both None when not given)."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
         "--resolution", type=float_range(*RESOLUTION_RANGE_M, "m"), default=None,
         help="garment edge length, m, in [{:g}, {:g}] (default: per category)".format(
             *RESOLUTION_RANGE_M))
+    group.add_argument(
+        "--resolution-scale", type=float_range(*RESOLUTION_SCALE_RANGE, "x"), default=None,
+        help="each category's default edge length times this, in [{:g}, {:g}] (default: "
+             "the scene's)".format(*RESOLUTION_SCALE_RANGE))
 
 
 def category_list(text: str) -> list[str]:

@@ -26,10 +26,28 @@ GARMENT_COUNT_RANGE = (1, 9)
 ``--garments`` flag."""
 RESOLUTION_RANGE_M = (0.005, 0.2)
 """Garment edge lengths (m) a scene accepts: finer takes hours, coarser is not cloth."""
+RESOLUTION_SCALE_RANGE = (0.5, 8.0)
+"""Multiples of each category's default edge length a scene accepts
+(``SceneConfig.resolution_scale`` and every ``--resolution-scale`` flag)."""
 OBSERVATION_POINTS = 4096
 """Points of an observed cloud (the paper's N): the default ``--num-points``."""
 MIN_OBSERVATION_POINTS = 16
 """The smallest observation a network can take (PointNet++ samples from it)."""
+
+
+def resolution_problem(resolution: float | None, resolution_scale: float | None) -> str | None:
+    """What is wrong with a run's garment resolution settings (None: nothing): an edge
+    length outside :data:`RESOLUTION_RANGE_M`, a scale outside
+    :data:`RESOLUTION_SCALE_RANGE`, or both given."""
+    r_lo, r_hi = RESOLUTION_RANGE_M
+    s_lo, s_hi = RESOLUTION_SCALE_RANGE
+    if resolution is not None and not r_lo <= resolution <= r_hi:  # also refuses nan
+        return f"--resolution must be in [{r_lo:g}, {r_hi:g}] m, got {resolution}"
+    if resolution_scale is not None and not s_lo <= resolution_scale <= s_hi:
+        return f"--resolution-scale must be in [{s_lo:g}, {s_hi:g}], got {resolution_scale}"
+    if resolution is not None and resolution_scale is not None:
+        return "give --resolution or --resolution-scale, not both"
+    return None
 
 
 def _default_arch() -> str:
@@ -326,6 +344,11 @@ class SceneConfig:
     lengths apart, so a pile is bulkier than real laundry and a small container holds
     smaller garments.
 
+    ``resolution_scale`` multiplies every category's default edge length (2: about a
+    quarter of the particles); an explicit ``resolution`` (m) given to the pile builder
+    overrides it. ``python -m affordance.resolution`` measures what coarser garments do to
+    the retrieval outcomes.
+
     ``max_crossings_between_garments``: pile acceptance's last guard: a settled pile in
     which more than this many mesh edges of one garment pass through another garment's
     triangles (:func:`taichi_garment.diagnostics.model_crossings`) is redrawn, as is one
@@ -360,7 +383,9 @@ class SceneConfig:
         _require(g_lo <= lo <= hi <= g_hi,
                  f"num_garments must satisfy {g_lo} <= min <= max <= {g_hi}")
         _require(len(self.categories) >= 1, "at least one garment category")
-        _require(self.resolution_scale > 0, "resolution_scale must be > 0")
+        s_lo, s_hi = RESOLUTION_SCALE_RANGE
+        _require(s_lo <= self.resolution_scale <= s_hi,
+                 f"resolution_scale must be in [{s_lo:g}, {s_hi:g}]")
         _require(0.2 <= self.garment_scale <= 2.0, "garment_scale must be in [0.2, 2]")
         _require(0 <= self.max_outside_fraction < 1, "max_outside_fraction in [0, 1)")
         _require(self.max_crossings_between_garments is None

@@ -98,6 +98,8 @@ class GarmentPileEnv:
         seed: pile seed used by :meth:`reset` when it is given none.
         garments: number of garments (default: the scene's range).
         resolution: garment edge length, m (default per category).
+        resolution_scale: each category's default edge length times this (default: the
+            scene's ``resolution_scale``); not together with ``resolution``.
         categories: restrict the garment categories (e.g. a held-out split).
         arch: Taichi arch, used only if Taichi is not initialised yet.
         num_points: observation size N.
@@ -112,6 +114,7 @@ class GarmentPileEnv:
         seed: int = 0,
         garments: int | None = None,
         resolution: float | None = None,
+        resolution_scale: float | None = None,
         categories=None,
         arch: str = "auto",
         num_points: int = OBSERVATION_POINTS,
@@ -121,6 +124,10 @@ class GarmentPileEnv:
         config = get_scene(scene) if isinstance(scene, str) else scene
         if categories is not None:
             config = config.replace(categories=tuple(GarmentCategory.parse(c) for c in categories))
+        if resolution_scale is not None:
+            if resolution is not None:
+                raise ValueError("give resolution or resolution_scale, not both")
+            config = config.replace(resolution_scale=float(resolution_scale))
         if num_points < 1 or step_budget < 1:
             raise ValueError("num_points and step_budget must be >= 1")
         self.config = config

@@ -94,7 +94,8 @@ def _retrieve(args, stage) -> int:
         return fail(str(err))
     note_first_compile()
     env = GarmentPileEnv(
-        args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution
+        args.scene, seed=args.seed, garments=args.garments, resolution=args.resolution,
+        resolution_scale=args.resolution_scale,
     )
     pile_bar, progress = pile_progress(f"building {args.scene} pile")
     try:

@@ -9,6 +9,7 @@ from scenes.config import (
     GARMENT_COUNT_RANGE,
     OBSERVATION_POINTS,
     RESOLUTION_RANGE_M,
+    RESOLUTION_SCALE_RANGE,
     scene_names,
 )
 
@@ -72,6 +73,8 @@ def test_shared_flags_parse_and_fail_alike(name, capsys):
            "--garments": (str(hi + 1), f"--garments must be an integer in [{lo}, {hi}]"),
            "--resolution": ("nan", "--resolution must be in [{:g}, {:g}] m".format(
                *RESOLUTION_RANGE_M)),
+           "--resolution-scale": ("nan", "--resolution-scale must be in [{:g}, {:g}] x".format(
+               *RESOLUTION_SCALE_RANGE)),
            "--arch": ("tpu", "--arch: invalid choice: 'tpu'"),
            "--categories": ("cape", "--categories: unknown category 'cape'"),
            "--num-points": ("8", "--num-points must be an integer >= 16")}

@@ -12,7 +12,7 @@ from scenes.config import (
     GARMENT_COUNT_RANGE,
     MIN_OBSERVATION_POINTS,
     OBSERVATION_POINTS,
-    RESOLUTION_RANGE_M,
+    resolution_problem,
 )
 
 from ..policy import PolicyError, Stage, policy_spec
@@ -61,6 +61,8 @@ class EvalConfig:
         episodes: piles per scene; seed: the run's seed (pile seeds, random streams).
         checkpoints: directory of the learned modules (see the module docstring).
         garments, resolution: pile size and garment edge length m (None: scene defaults).
+        resolution_scale: each category's default edge length times this (None: the
+            scene's); not with ``resolution``.
         categories: restrict the garment categories (e.g. compact ones for smoke tests).
         held_out_category: evaluate on piles of this category only.
         novel_shapes: evaluate the second disjoint seed block.
@@ -78,6 +80,7 @@ class EvalConfig:
     out: str = "renders/eval"
     garments: int | None = None
     resolution: float | None = None
+    resolution_scale: float | None = None
     categories: tuple[str, ...] | None = None
     held_out_category: str | None = None
     novel_shapes: bool = False
@@ -114,10 +117,9 @@ class EvalConfig:
         g_lo, g_hi = GARMENT_COUNT_RANGE
         if self.garments is not None and not g_lo <= self.garments <= g_hi:
             raise EvalError(f"garments must be in [{g_lo}, {g_hi}], got {self.garments}")
-        r_lo, r_hi = RESOLUTION_RANGE_M
-        if self.resolution is not None and not r_lo <= self.resolution <= r_hi:
-            raise EvalError(f"resolution must be in [{r_lo:g}, {r_hi:g}] m, "
-                            f"got {self.resolution}")
+        problem = resolution_problem(self.resolution, self.resolution_scale)
+        if problem:
+            raise EvalError(problem)
         if self.step_budget is not None and self.step_budget < 1:
             raise EvalError(f"step budget must be >= 1, got {self.step_budget}")
         if self.num_points < MIN_OBSERVATION_POINTS:

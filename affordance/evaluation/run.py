@@ -29,7 +29,9 @@ def _make_env(config: EvalConfig, scene: str):
         biggest = config.garments or get_scene(scene).num_garments[1]
         budget = (MAX_ROUNDS + 1) * biggest
     return GarmentPileEnv(scene, seed=config.pile_seeds()[0], garments=config.garments,
-                          resolution=config.resolution, categories=config.env_categories,
+                          resolution=config.resolution,
+                          resolution_scale=config.resolution_scale,
+                          categories=config.env_categories,
                           arch=config.arch, num_points=config.num_points, step_budget=budget)
 
 
