@@ -24,9 +24,10 @@ retrievals succeed with 90 % precision) and stores it in the checkpoint.
 Defaults follow the paper: Adam lr 8e-4, weight decay 1e-4, batch 128 (place 64), 120 epochs
 for retrieval and 80 for pick/place.
 
-Every epoch writes ``last.pt`` (and ``best.pt`` on a new lowest held-out loss), ``metrics.csv``
-and ``curve.png`` into ``--out``; ``--resume`` continues from ``last.pt`` with its optimizer
-state up to ``--epochs`` in total. The same loop serves code: :func:`train` (a dataset
+Every epoch writes ``last.pt`` (and ``best.pt`` on a new lowest held-out loss, with the
+held-out calibration curve of that model: ``calibration.json`` / ``calibration.png``),
+``metrics.csv`` and ``curve.png`` into ``--out``; ``--resume`` continues from ``last.pt`` with
+its optimizer state up to ``--epochs`` in total. The same loop serves code: :func:`train` (a dataset
 directory) and :func:`train_arrays` (in-memory arrays, e.g. an online stage).
 """
 
@@ -85,6 +86,7 @@ __all__ = [
     "validate",
     "binary_metrics",
     "auroc",
+    "reliability",
     "label_adaptation",
     "margin_rule_for",
     "main",
@@ -264,6 +266,27 @@ def binary_metrics(scores: np.ndarray, labels: np.ndarray, threshold: float = 0.
     }
 
 
+def reliability(scores: np.ndarray, labels: np.ndarray, bins: int = 10) -> dict[str, Any]:
+    """The calibration curve of held-out scores: ``bins`` equal-width score bins over
+    [0, 1], each with its sample count, mean score and observed success rate (None when
+    empty), and the expected calibration error (count-weighted |rate - mean score|; NaN
+    without samples)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel().astype(np.float64)
+    which = np.clip((s * bins).astype(np.int64), 0, bins - 1)
+    rows, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        n = int(m.sum())
+        rows.append({"lo": b / bins, "hi": (b + 1) / bins, "count": n,
+                     "mean_score": float(s[m].mean()) if n else None,
+                     "success_rate": float(y[m].mean()) if n else None})
+        if n:
+            ece += n * abs(float(y[m].mean()) - float(s[m].mean()))
+    return {"bins": rows, "num_samples": len(s),
+            "ece": ece / len(s) if len(s) else float("nan")}
+
+
 # --------------------------------------------------------------------------- loop pieces
 
 
@@ -370,6 +393,39 @@ def _write_csv(path: pathlib.Path, history: Sequence[Mapping[str, float]]) -> No
     atomic_write(path, lambda f: f.write(data))
 
 
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    return buf.getvalue()
+
+
+def _write_calibration(out: pathlib.Path, curve: Mapping[str, Any], title: str) -> None:
+    """``calibration.json`` and ``calibration.png``: the held-out reliability curve."""
+    import json
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    text = json.dumps(curve, indent=1).encode()
+    atomic_write(out / "calibration.json", lambda f: f.write(text))
+    full = [b for b in curve["bins"] if b["count"]]
+    fig = Figure(figsize=(4.5, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], "--", color="0.6", label="calibrated")
+    ax.plot([b["mean_score"] for b in full], [b["success_rate"] for b in full], "o-",
+            label=f"held-out (ECE {curve['ece']:.3f})")
+    for b in full:
+        ax.annotate(str(b["count"]), (b["mean_score"], b["success_rate"]), fontsize=7,
+                    textcoords="offset points", xytext=(3, 3))
+    ax.set(xlabel="predicted score", ylabel="observed success rate", xlim=(0, 1),
+           ylim=(0, 1.02), title=title)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    data = _png(fig)
+    atomic_write(out / "calibration.png", lambda f: f.write(data))
+
+
 def _write_curve(path: pathlib.Path, history: Sequence[Mapping[str, float]],
                  title: str) -> None:
     # The object API, not pyplot: no global backend switch, safe in any host process.
@@ -389,9 +445,7 @@ def _write_curve(path: pathlib.Path, history: Sequence[Mapping[str, float]],
     ax2.set(xlabel="epoch", ylim=(0, 1.02), title="held-out")
     ax2.legend()
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    data = buf.getvalue()
+    data = _png(fig)
     atomic_write(path, lambda f: f.write(data))
 
 
@@ -466,7 +520,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
             seen += len(label)
             bar.set_postfix(loss=f"{loss.item():.4f}")
         train_time = time.perf_counter() - t0
-        calibration = None
+        calibration, scores = None, None
         if val_set is not None and len(val_set):
             scores, labels, loss_sum_val = held_out_scores(model, val_set, cfg.batch_size,
                                                             device)
@@ -494,6 +548,9 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
             best_loss = score
             save_checkpoint(best_path, model, model_cfg, step=step, epoch=epoch,
                             data_summary=summary, metrics=row, extra=extra)
+            if scores is not None:  # the best model's held-out calibration curve
+                _write_calibration(out, {"epoch": epoch, **reliability(scores, labels)},
+                                   f"{cfg.module.value}: held-out, epoch {epoch}")
         save_checkpoint(last_path, model, model_cfg, step=step, epoch=epoch,
                         optimizer_state=opt.state_dict(), data_summary=summary, metrics=row,
                         extra=extra)

@@ -438,6 +438,22 @@ def test_auroc_matches_pairwise(rng):
     assert (m["accuracy"], m["precision"], m["recall"]) == (0.75, 2 / 3, 1.0)
 
 
+def test_reliability_bins_scores_and_weighs_the_calibration_error():
+    scores = np.array([0.05, 0.15, 0.12, 0.95, 1.0, 0.91])
+    labels = np.array([0, 1, 0, 1, 1, 0])
+    curve = T.reliability(scores, labels, bins=10)
+    counts = [b["count"] for b in curve["bins"]]
+    assert counts == [1, 2, 0, 0, 0, 0, 0, 0, 0, 3]  # a score of 1.0 goes in the last bin
+    assert curve["bins"][1]["success_rate"] == 0.5
+    assert curve["bins"][1]["mean_score"] == pytest.approx(0.135)
+    assert curve["bins"][2]["success_rate"] is None
+    want = (1 * 0.05 + 2 * abs(0.5 - 0.135) + 3 * abs(2 / 3 - (0.95 + 1.0 + 0.91) / 3)) / 6
+    assert curve["ece"] == pytest.approx(want)
+    perfect = T.reliability(np.array([0.0, 0.0, 1.0]), np.array([0, 0, 1]))
+    assert perfect["ece"] == pytest.approx(0.0)
+    assert math.isnan(T.reliability(np.zeros(0), np.zeros(0))["ece"])
+
+
 def test_train_cli_epoch_resume_and_errors(tmp_path, rng, capsys):
     root = tmp_path / "ds"
     with D.ShardWriter(root, "retrieval", shard_size=8) as w:
@@ -448,9 +464,11 @@ def test_train_cli_epoch_resume_and_errors(tmp_path, rng, capsys):
     args = ["--module", "retrieval", "--data", str(root), "--out", str(out), "--batch-size", "8",
             "--model-size", "tiny", "--val-fraction", "0.25", "--no-progress"]
     assert T.main(args + ["--epochs", "1"]) == 0
-    for f in ("last.pt", "best.pt", "metrics.csv", "curve.png"):
+    for f in ("last.pt", "best.pt", "metrics.csv", "curve.png", "calibration.png"):
         assert (out / f).stat().st_size > 0
     assert (out / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["epoch"] == 1 and sum(b["count"] for b in cal["bins"]) == cal["num_samples"] > 0
     assert T.main(args + ["--epochs", "2", "--resume"]) == 0
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert [r["epoch"] for r in rows] == ["1", "2"]
