@@ -14,10 +14,9 @@ from typing import Any
 
 from scenes.config import (
     DEFAULT_ARCH,
-    GARMENT_COUNT_RANGE,
     MIN_OBSERVATION_POINTS,
     OBSERVATION_POINTS,
-    resolution_problem,
+    pile_settings_problem,
 )
 
 from .data import SampleKind
@@ -87,10 +86,8 @@ class CollectConfig:
             raise CollectError("--address is for --backend ray")
         if self.seed < 0:
             raise CollectError(f"--seed must be >= 0, got {self.seed}")
-        g_lo, g_hi = GARMENT_COUNT_RANGE
-        if self.garments is not None and not g_lo <= self.garments <= g_hi:
-            raise CollectError(f"--garments must be in [{g_lo}, {g_hi}], got {self.garments}")
-        problem = resolution_problem(self.resolution, self.resolution_scale)
+        problem = pile_settings_problem(garments=self.garments, resolution=self.resolution,
+                                        resolution_scale=self.resolution_scale)
         if problem:
             raise CollectError(problem)
         if self.categories is not None:

@@ -63,9 +63,10 @@ class OnlineConfig:
             raise ValueError("batch composition must be >= 0")
         if self.failures_per_batch + self.offline_per_batch == 0:
             raise ValueError("a batch needs failures or offline samples")
-        from scenes.config import resolution_problem
+        from scenes.config import pile_settings_problem
 
-        problem = resolution_problem(self.resolution, self.resolution_scale)
+        problem = pile_settings_problem(resolution=self.resolution,
+                                        resolution_scale=self.resolution_scale)
         if problem:
             raise ValueError(problem)
 

@@ -30,6 +30,7 @@ an interrupted study resumes where it stopped; a rerun with other settings is re
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -65,7 +66,7 @@ class StudyConfig:
     garments: int | None = None
 
     def __post_init__(self) -> None:
-        from scenes.config import GARMENT_COUNT_RANGE, RESOLUTION_SCALE_RANGE, scene_names
+        from scenes.config import RESOLUTION_SCALE_RANGE, pile_settings_problem, scene_names
 
         if self.scene not in scene_names():
             raise StudyError(f"unknown scene {self.scene!r}; valid: {', '.join(scene_names())}")
@@ -80,9 +81,9 @@ class StudyConfig:
             raise StudyError("--piles and --points-per-garment must be >= 1")
         if self.seed < 0:
             raise StudyError(f"--seed must be >= 0, got {self.seed}")
-        g_lo, g_hi = GARMENT_COUNT_RANGE
-        if self.garments is not None and not g_lo <= self.garments <= g_hi:
-            raise StudyError(f"--garments must be in [{g_lo}, {g_hi}], got {self.garments}")
+        problem = pile_settings_problem(garments=self.garments)
+        if problem:
+            raise StudyError(problem)
 
     def settings(self) -> dict[str, Any]:
         """What decides a record (a resumed study must match it; scales may be added)."""
@@ -165,9 +166,11 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     by_scale: dict[float, list[dict[str, Any]]] = {}
     for r in sorted(records, key=lambda r: (r["scale"], r["pile_seed"])):
         by_scale.setdefault(float(r["scale"]), []).append(r)
-    finest = {r["pile_seed"]: r for r in built if r["scale"] == min(by_scale, default=0.0)}
+    finest_scale = min(by_scale, default=None)
+    finest = {r["pile_seed"]: r for r in built if r["scale"] == finest_scale}
     rows = []
     for scale, recs in by_scale.items():
+        coarser = scale != finest_scale  # compared with the finest; None for the finest
         ok = [r for r in recs if "error" not in r]
         tries = [t for r in ok for t in r["retrievals"]]
         covered, free, mixed, garments, comparable = [], [], 0, 0, 0
@@ -209,23 +212,16 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             "success_covered": _rate(covered),
             "covered_share": _rate([g["resting_on_it"] > 0 for r in ok for g in r["garments"]]),
             "mixed_garments": mixed / garments if garments else None,
-            "comparable_piles": comparable if scale != min(by_scale) else None,
-            "agree_covered_vs_finest": _rate(agree_cover) if scale != min(by_scale) else None,
-            "agree_outcome_vs_finest": _rate(agree_outcome) if scale != min(by_scale) else None,
-            "reasons": dict(sorted(_count(t["reason"] for t in tries).items())),
+            "comparable_piles": comparable if coarser else None,
+            "agree_covered_vs_finest": _rate(agree_cover) if coarser else None,
+            "agree_outcome_vs_finest": _rate(agree_outcome) if coarser else None,
+            "reasons": dict(sorted(collections.Counter(t["reason"] for t in tries).items())),
         })
     return rows
 
 
 def _categories(record: dict[str, Any]) -> list[str]:
     return [g["category"] for g in sorted(record["garments"], key=lambda g: g["index"])]
-
-
-def _count(items) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for x in items:
-        out[x] = out.get(x, 0) + 1
-    return out
 
 
 def _fmt(x, spec: str = ".2f") -> str:

@@ -35,10 +35,15 @@ MIN_OBSERVATION_POINTS = 16
 """The smallest observation a network can take (PointNet++ samples from it)."""
 
 
-def resolution_problem(resolution: float | None, resolution_scale: float | None) -> str | None:
-    """What is wrong with a run's garment resolution settings (None: nothing): an edge
-    length outside :data:`RESOLUTION_RANGE_M`, a scale outside
-    :data:`RESOLUTION_SCALE_RANGE`, or both given."""
+def pile_settings_problem(*, garments: int | None = None, resolution: float | None = None,
+                          resolution_scale: float | None = None) -> str | None:
+    """What is wrong with the pile settings of a run (None: nothing; None settings are the
+    scene's own): a garment count outside :data:`GARMENT_COUNT_RANGE`, an edge length
+    outside :data:`RESOLUTION_RANGE_M`, a scale outside :data:`RESOLUTION_SCALE_RANGE`, or
+    both an edge length and a scale."""
+    g_lo, g_hi = GARMENT_COUNT_RANGE
+    if garments is not None and not g_lo <= garments <= g_hi:
+        return f"--garments must be in [{g_lo}, {g_hi}], got {garments}"
     r_lo, r_hi = RESOLUTION_RANGE_M
     s_lo, s_hi = RESOLUTION_SCALE_RANGE
     if resolution is not None and not r_lo <= resolution <= r_hi:  # also refuses nan

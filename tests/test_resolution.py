@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from affordance import resolution as study
-from scenes.config import RESOLUTION_SCALE_RANGE, get_scene, resolution_problem
+from scenes.config import RESOLUTION_SCALE_RANGE, get_scene, pile_settings_problem
 
 
 def _record(scale, seed, garments, tries):
@@ -118,9 +118,10 @@ def test_resolution_scale_coarsens_every_category_and_is_checked():
     lo, hi = RESOLUTION_SCALE_RANGE
     with pytest.raises(ValueError, match="resolution_scale"):
         cfg.replace(resolution_scale=hi * 2)
-    assert resolution_problem(None, 2.0) is None
-    assert "not both" in resolution_problem(0.02, 2.0)
-    assert "--resolution-scale must be in" in resolution_problem(None, float("nan"))
+    assert pile_settings_problem(resolution_scale=2.0) is None
+    assert "not both" in pile_settings_problem(resolution=0.02, resolution_scale=2.0)
+    assert "--resolution-scale must be in" in pile_settings_problem(resolution_scale=float("nan"))
+    assert "--garments must be in" in pile_settings_problem(garments=0)
 
 
 def test_resolution_scale_reaches_the_env_and_the_collector(ti_cpu):

@@ -9,10 +9,9 @@ from typing import Any
 from scenes.cli import ALL_SCENES
 from scenes.config import (
     DEFAULT_ARCH,
-    GARMENT_COUNT_RANGE,
     MIN_OBSERVATION_POINTS,
     OBSERVATION_POINTS,
-    resolution_problem,
+    pile_settings_problem,
 )
 
 from ..policy import PolicyError, Stage, policy_spec
@@ -114,10 +113,8 @@ class EvalConfig:
         if not 1 <= self.episodes <= SEEDS_PER_RUN:
             raise EvalError(f"episodes must be in [1, {SEEDS_PER_RUN}], got {self.episodes}")
         eval_pile_seed(self.seed, 0)  # validates the seed
-        g_lo, g_hi = GARMENT_COUNT_RANGE
-        if self.garments is not None and not g_lo <= self.garments <= g_hi:
-            raise EvalError(f"garments must be in [{g_lo}, {g_hi}], got {self.garments}")
-        problem = resolution_problem(self.resolution, self.resolution_scale)
+        problem = pile_settings_problem(garments=self.garments, resolution=self.resolution,
+                                        resolution_scale=self.resolution_scale)
         if problem:
             raise EvalError(problem)
         if self.step_budget is not None and self.step_budget < 1:
