@@ -3,6 +3,7 @@
     python benchmarks/retrieval.py                       # washer, sofa, basket; seed 3
     python benchmarks/retrieval.py --scenes washer --attempts 5 --json
     python benchmarks/retrieval.py --profile             # + share of time per kernel group
+    python benchmarks/retrieval.py --resolution-scale 2 --schedules partitioned serial
 
 Per scene (scene defaults: garment count, resolution, solver): the pile of ``--seed`` is
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
@@ -12,6 +13,9 @@ dropped contact candidates, edge-triangle crossings (diagnostics.model_crossings
 settled pile and after each attempt, and with ``--profile`` the share of kernel time per
 group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times)
 with the kernel time of one substep and of one neighbour-list build.
+With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) each scene runs the
+same pile and attempts under each, and reports each one's median wall time as a ratio to
+the first's (PARTITIONED and SERIAL give the same results, so the same outcomes).
 Progress goes to stderr.
 """
 
@@ -37,7 +41,8 @@ def _kernel_ms() -> dict[str, float]:
     for record in prog.get_kernel_profiler_records():
         name = record.name
         group = next(
-            (g for g in ("substep", "build_neighbors", "lists_excess", "measure_particles")
+            (g for g in ("substep", "step_frame_serial", "build_neighbors", "lists_excess",
+                         "measure_particles")
              if name.startswith(g)), "other (copies, camera)",
         )  # fmt: skip
         totals[group] = totals.get(group, 0.0) + record.kernel_time
@@ -45,18 +50,24 @@ def _kernel_ms() -> dict[str, float]:
     return dict(sorted(totals.items(), key=lambda kv: -kv[1]))
 
 
-def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
+def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
+              schedule: str = "auto", resolution_scale: float | None = None) -> dict:
+    import dataclasses
+
+    from scenes.config import get_scene
     from scenes.env import GarmentPileEnv
     from scenes.pile import FRAME_DT
     from taichi_garment.diagnostics import model_crossings
 
     t0 = time.perf_counter()
-    env = GarmentPileEnv(scene, seed=seed)
+    config = get_scene(scene)
+    config = config.replace(solver=dataclasses.replace(config.solver, spring_schedule=schedule))
+    env = GarmentPileEnv(config, seed=seed, resolution_scale=resolution_scale)
     obs = env.reset()
     pile = env.pile
     model, solver = pile.model, pile.solver
     log(f"{scene}: pile of {pile.num_garments} garments, {model.num_particles} particles "
-        f"built in {time.perf_counter() - t0:.1f} s")
+        f"built in {time.perf_counter() - t0:.1f} s ({solver.schedule.value} schedule)")
     before = model_crossings(model, pile.positions(), pile.control.garment_enabled)
     snap = env.snapshot()
     rng = np.random.default_rng(seed)
@@ -89,14 +100,18 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
         shares = {k: v / whole for k, v in ms.items()}
         # What one substep and one build cost on this machine: the floor under any
         # rebuild rule (substeps) and what a rebuild rule saves per build avoided.
+        # A SERIAL frame's kernel holds its builds too: its substeps read as whole.
+        stepping = ms.get("substep", 0.0) + ms.get("step_frame_serial", 0.0)
         costs = dict(
-            substep_ms=ms.get("substep", 0.0) / sum(r["substeps"] for r in rows),
+            substep_ms=stepping / sum(r["substeps"] for r in rows),
             build_ms=ms.get("build_neighbors", 0.0) / max(1, sum(r["builds"] for r in rows)),
         )
     walls = [r["wall_s"] for r in rows]
     sims = [r["sim_s"] for r in rows]
     return dict(
-        scene=scene, seed=seed, particles=model.num_particles, garments=pile.num_garments,
+        scene=scene, seed=seed, schedule=solver.schedule.value,
+        resolution_scale=resolution_scale, particles=model.num_particles,
+        garments=pile.num_garments,
         attempts=attempts, wall_s_min=min(walls), wall_s_median=statistics.median(walls),
         sim_s_median=statistics.median(sims),
         wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
@@ -110,7 +125,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log) -> dict:
 
 
 def main(argv=None) -> int:
-    from scenes.config import scene_names
+    from scenes.config import pile_settings_problem, scene_names
+    from taichi_garment.solver import SpringSchedule
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=["washer", "sofa", "basket"],
@@ -119,10 +135,19 @@ def main(argv=None) -> int:
     p.add_argument("--attempts", type=int, default=3, help="retrievals per pile (>= 1)")
     p.add_argument("--arch", default="cpu")
     p.add_argument("--profile", action="store_true", help="kernel time per group")
+    p.add_argument("--resolution-scale", type=float, default=None,
+                   help="each category's default edge length times this (scene default 1)")
+    p.add_argument("--schedules", nargs="+", default=["auto"],
+                   choices=[s.value for s in SpringSchedule],
+                   help="spring schedules to run each scene under; the first is the "
+                        "reference of the wall-time ratios (default: auto)")
     p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
     args = p.parse_args(argv)
     if args.attempts < 1 or args.seed < 0:
         p.error("--attempts must be >= 1 and --seed >= 0")
+    problem = pile_settings_problem(resolution_scale=args.resolution_scale)
+    if problem:
+        p.error(problem)
     import taichi_garment as tg
 
     tg.init(args.arch, kernel_profiler=args.profile)
@@ -130,12 +155,23 @@ def main(argv=None) -> int:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    results = [run_scene(s, args.seed, args.attempts, args.profile, log) for s in args.scenes]
+    results = []
+    for scene in args.scenes:
+        runs = [run_scene(scene, args.seed, args.attempts, args.profile, log,
+                          schedule=sched, resolution_scale=args.resolution_scale)
+                for sched in args.schedules]
+        for r in runs:
+            r["wall_ratio_to_first_schedule"] = r["wall_s_median"] / runs[0]["wall_s_median"]
+            r["same_outcomes_as_first_schedule"] = r["outcomes"] == runs[0]["outcomes"]
+        results += runs
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
     for r in results:
-        print(f"{r['scene']:7s} seed {r['seed']}: {r['particles']} particles, "
+        print(f"{r['scene']:7s} seed {r['seed']} ({r['schedule']}, "
+              f"{r['wall_ratio_to_first_schedule']:.2f}x the first schedule's wall"
+              f"{'' if r['same_outcomes_as_first_schedule'] else ', other outcomes'}): "
+              f"{r['particles']} particles, "
               f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
               f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
               f"simulated = {r['wall_per_sim_median']:.1f}x real time; "

@@ -321,6 +321,8 @@ class ColliderArrays:
     grid: ti.Ndarray
     coll_i: ti.Ndarray
     coll_f: ti.Ndarray
+    version: int = 0
+    """How many times :meth:`update` overwrote the arrays (solvers drop what they cached)."""
 
     @property
     def args(self) -> tuple:
@@ -336,6 +338,7 @@ class ColliderArrays:
             require(tuple(nd.shape) == host.shape,
                      f"update: {name} shape {host.shape} != uploaded {tuple(nd.shape)}")
             nd.from_numpy(host)
+        object.__setattr__(self, "version", self.version + 1)
 
 
 # --------------------------------------------------------------------------------------

@@ -37,6 +37,7 @@ Props = ti.types.vector(5, ti.f32)
 PropsArr = ti.types.ndarray(dtype=Props, ndim=1)
 
 Vec3Arr = ti.types.ndarray(dtype=vec3, ndim=1)
+Vec4Arr = ti.types.ndarray(dtype=ti.math.vec4, ndim=1)
 Vec2Arr = ti.types.ndarray(dtype=ti.math.vec2, ndim=1)
 IVec2Arr = ti.types.ndarray(dtype=ti.math.ivec2, ndim=1)
 FArr = ti.types.ndarray(dtype=ti.f32, ndim=1)
@@ -421,15 +422,16 @@ def _find_partners(
 
 @ti.func
 def _measure_positions(
-    x: ti.template(), enabled: ti.template(), spread: ti.template(),
+    stride: ti.template(), x: ti.template(), enabled: ti.template(), spread: ti.template(),
     spread_starts: ti.template(), boxes: ti.template(),
 ):
-    """The BUILD boxes (m) of the enabled positions of each block of particles."""
+    """The BUILD boxes (m) of the enabled positions of each block of particles (``stride``:
+    see :func:`_build_lists`)."""
     num_blocks = boxes.shape[1]
-    for t in range(SPREAD_TASKS * CHUNK):
-        if t % CHUNK != 0:
+    for t in range(SPREAD_TASKS * stride):
+        if t % stride != 0:
             continue
-        q = t // CHUNK
+        q = t // stride
         for b in range(q * num_blocks // SPREAD_TASKS, (q + 1) * num_blocks // SPREAD_TASKS):
             lo = vec3(1e30)
             hi = vec3(-1e30)
@@ -440,6 +442,47 @@ def _measure_positions(
                     hi = ti.max(hi, x[i])
             boxes[BUILD_LO, b] = lo
             boxes[BUILD_HI, b] = hi
+
+
+@ti.func
+def _build_lists(
+    stride: ti.template(), x: ti.template(), x_build: ti.template(), rest: ti.template(),
+    radius: ti.template(), garment: ti.template(), enabled: ti.template(),
+    excl_offsets: ti.template(), excl_indices: ti.template(), bucket_of: ti.template(),
+    bucket_start: ti.template(), bucket_items: ti.template(), bucket_points: ti.template(),
+    own_count: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
+    longest: ti.template(), spread: ti.template(), spread_starts: ti.template(),
+    boxes: ti.template(), cell, margin,
+):
+    """The work of :func:`build_neighbors`; ``stride`` is CHUNK where its loops run in
+    parallel (at the top of a kernel), 1 where they run in a serial loop."""
+    mask = bucket_start.shape[0] - 3
+    longest[0] = 0
+    _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
+                    bucket_points, 1.0 / cell, mask)
+    for i in range(x.shape[0]):
+        x_build[i] = x[i]
+        count = 0
+        if enabled[i] != 0:
+            count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
+                                   bucket_start, bucket_items, bucket_points, nbr,
+                                   cell, margin, mask)
+        own_count[i] = count
+        nbr_count[i] = count
+    for i in range(x.shape[0]):
+        # Slots below own_count[j] are j's own finds, never written here.
+        for k in range(ti.min(own_count[i], nbr.shape[1])):
+            j = nbr[i, k]
+            slot = ti.atomic_add(nbr_count[j], 1)
+            if slot < nbr.shape[1]:
+                nbr[j, slot] = i
+    for i in range(x.shape[0]):
+        count = nbr_count[i]
+        ti.atomic_max(longest[0], count)
+        if count <= nbr.shape[1]:
+            count = _sort_row(i, count, nbr)
+        nbr_count[i] = ti.min(count, nbr.shape[1])
+    _measure_positions(stride, x, enabled, spread, spread_starts, boxes)
 
 
 @ti.kernel
@@ -484,33 +527,9 @@ def build_neighbors(
     slots, in any order). Rows are then sorted by index, so they do not depend on the
     order candidates were visited or added in: deterministic.
     """
-    mask = bucket_start.shape[0] - 3
-    longest[0] = 0
-    _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
-                    bucket_points, 1.0 / cell, mask)
-    for i in x:
-        x_build[i] = x[i]
-        count = 0
-        if enabled[i] != 0:
-            count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
-                                   bucket_start, bucket_items, bucket_points, nbr,
-                                   cell, margin, mask)
-        own_count[i] = count
-        nbr_count[i] = count
-    for i in x:
-        # Slots below own_count[j] are j's own finds, never written here.
-        for k in range(ti.min(own_count[i], nbr.shape[1])):
-            j = nbr[i, k]
-            slot = ti.atomic_add(nbr_count[j], 1)
-            if slot < nbr.shape[1]:
-                nbr[j, slot] = i
-    for i in x:
-        count = nbr_count[i]
-        ti.atomic_max(longest[0], count)
-        if count <= nbr.shape[1]:
-            count = _sort_row(i, count, nbr)
-        nbr_count[i] = ti.min(count, nbr.shape[1])
-    _measure_positions(x, enabled, spread, spread_starts, boxes)
+    _build_lists(CHUNK, x, x_build, rest, radius, garment, enabled, excl_offsets,
+                 excl_indices, bucket_of, bucket_start, bucket_items, bucket_points, own_count,
+                 nbr, nbr_count, longest, spread, spread_starts, boxes, cell, margin)
 
 
 @ti.func
@@ -579,15 +598,17 @@ def _lists_excess(boxes: ti.template(), margin, contact):
 
 @ti.func
 def _measure_displacements(
-    x: ti.template(), v: ti.template(), x_build: ti.template(), enabled: ti.template(),
-    spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(), gravity, h,
+    stride: ti.template(), x: ti.template(), v: ti.template(), x_build: ti.template(),
+    enabled: ti.template(), spread: ti.template(), spread_starts: ti.template(),
+    boxes: ti.template(), gravity, h,
 ):
-    """The DISP boxes of each block of particles (see :func:`_add_displacement`)."""
+    """The DISP boxes of each block of particles (see :func:`_add_displacement`;
+    ``stride``: see :func:`_build_lists`)."""
     num_blocks = boxes.shape[1]
-    for t in range(SPREAD_TASKS * CHUNK):
-        if t % CHUNK != 0:
+    for t in range(SPREAD_TASKS * stride):
+        if t % stride != 0:
             continue
-        q = t // CHUNK
+        q = t // stride
         for b in range(q * num_blocks // SPREAD_TASKS, (q + 1) * num_blocks // SPREAD_TASKS):
             lo = vec3(1e30)
             hi = vec3(-1e30)
@@ -610,40 +631,66 @@ def lists_excess(
     starts in it, ``boxes`` (4, B) vec3 (see the top of this module); gravity (gx, gy, gz)
     m/s^2; ``contact`` m is twice the largest contact radius.
     """
-    _measure_displacements(x, v, x_build, enabled, spread, spread_starts, boxes,
+    _measure_displacements(CHUNK, x, v, x_build, enabled, spread, spread_starts, boxes,
                            vec3(gx, gy, gz), h)
     return _lists_excess(boxes, margin, contact)
+
+
+#: A collider's signed distance changes at most 1/ROOM_FACTOR m per m moved: 1 for the
+#: analytic shapes and their CSG (exact distances, or max/min of them), up to sqrt(3) for
+#: a GridSDF's trilinear interpolation; see :func:`_collide`.
+ROOM_FACTOR = 0.5
+#: m taken off each particle's room, for the float rounding of the distances.
+ROOM_SLACK = 1e-6
 
 
 @ti.func
 def _collide(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
-    coll_i: ti.template(), coll_f: ti.template(), num_colliders,
+    room: ti.template(), ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(),
+    grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(), num_colliders,
 ):
     """Keep particle i ``thickness`` m outside every SDF collider, with Coulomb friction:
     this substep's tangential slip is cancelled while below mu_s times the penetration
     (static), else reduced by mu_k times it (kinetic); a coefficient is the geometric mean
-    of the collider's and the cloth's."""
+    of the collider's and the cloth's.
+
+    ``room`` (N,) vec4 (position m, room m): where the colliders were last evaluated for
+    particle i and how far it may move from there before any could be within its
+    thickness (a bound from the distances then, see ROOM_FACTOR). Within its room a
+    particle skips the colliders: their push would be zero, so the result is the same
+    whatever the rooms hold (a room of -1 forces an evaluation). In a pile most particles
+    rest on other cloth, not on the fixture, and a fixture's CSG costs ~0.4 us a particle.
+    """
     if w[i] > 0.0:
-        pi = props[i]
-        thickness = pi[PROP_THICKNESS]
-        for c in range(num_colliders):
-            if _colliders.aabb_distance(c, x[i], coll_f) <= thickness:
-                sd = _colliders.eval_collider(c, x[i], ops, prim_i, prim_f, grid, coll_i)
-                pen = thickness - sd[0]
-                if pen > 0.0:
-                    n = ti.Vector([sd[1], sd[2], sd[3]])
-                    xi = x[i] + pen * n
-                    rel = xi - x_prev[i]
-                    rel_t = rel - rel.dot(n) * n
-                    slip2 = rel_t.dot(rel_t)
-                    limit = ti.sqrt(coll_f[c, 0]) * pi[PROP_MU_S] * pen
-                    scale = 1.0
-                    if slip2 > limit * limit:
-                        mu_k = ti.sqrt(coll_f[c, 1]) * pi[PROP_MU_K]
-                        scale = ti.min(1.0, mu_k * pen / ti.sqrt(slip2))
-                    x[i] = xi - scale * rel_t
+        r = room[i]
+        if (x[i] - vec3(r[0], r[1], r[2])).norm() >= r[3]:
+            pi = props[i]
+            thickness = pi[PROP_THICKNESS]
+            free = 1e30
+            for c in range(num_colliders):
+                box = _colliders.aabb_distance(c, x[i], coll_f)
+                if box <= thickness:
+                    sd = _colliders.eval_collider(c, x[i], ops, prim_i, prim_f, grid, coll_i)
+                    pen = thickness - sd[0]
+                    if pen > 0.0:
+                        n = ti.Vector([sd[1], sd[2], sd[3]])
+                        xi = x[i] + pen * n
+                        rel = xi - x_prev[i]
+                        rel_t = rel - rel.dot(n) * n
+                        slip2 = rel_t.dot(rel_t)
+                        limit = ti.sqrt(coll_f[c, 0]) * pi[PROP_MU_S] * pen
+                        scale = 1.0
+                        if slip2 > limit * limit:
+                            mu_k = ti.sqrt(coll_f[c, 1]) * pi[PROP_MU_K]
+                            scale = ti.min(1.0, mu_k * pen / ti.sqrt(slip2))
+                        x[i] = xi - scale * rel_t
+                        free = 0.0
+                    else:
+                        free = ti.min(free, -pen * ROOM_FACTOR)
+                else:
+                    free = ti.min(free, box - thickness)
+            room[i] = ti.Vector([x[i][0], x[i][1], x[i][2], free - ROOM_SLACK])
 
 
 @ti.func
@@ -666,8 +713,8 @@ def _begin_iteration(
 def _finish_particle(
     i, with_contact: ti.template(), correction, x: ti.template(), v: ti.template(),
     x_prev: ti.template(), x_pred: ti.template(), w: ti.template(), props: ti.template(),
-    ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
-    coll_i: ti.template(), coll_f: ti.template(), num_colliders, inv_h,
+    room: ti.template(), ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(),
+    grid: ti.template(), coll_i: ti.template(), coll_f: ti.template(), num_colliders, inv_h,
 ):
     """Last contact ``correction`` (m), collider push-out with friction, then
     v = v* + (x - x*) / h from the predicted velocity and position.
@@ -679,7 +726,7 @@ def _finish_particle(
     then exact."""
     if ti.static(with_contact):
         x[i] = x[i] + correction
-    _collide(i, x, x_prev, w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
+    _collide(i, x, x_prev, w, props, room, ops, prim_i, prim_f, grid, coll_i, coll_f,
              num_colliders)
     v[i] = v[i] + (x[i] - x_pred[i]) * inv_h
 
@@ -714,6 +761,7 @@ def substep_colored(
     dx: Vec3Arr,
     lam: FArr,
     props: PropsArr,
+    room: Vec4Arr,
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
@@ -772,7 +820,7 @@ def substep_colored(
                           (read + it - contact_from) % 2, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
-                         ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
+                         room, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
 
 
 @ti.func
@@ -788,6 +836,75 @@ def _contact_correction(
     return corr * relaxation
 
 
+@ti.func
+def _substep_blocks(
+    stride: ti.template(), iterations: ti.template(), contact_from: ti.template(),
+    x: ti.template(), v: ti.template(), x_prev: ti.template(), x_pred: ti.template(),
+    w: ti.template(), x_seen: ti.template(), lam: ti.template(), props: ti.template(),
+    room: ti.template(), enabled: ti.template(), attach: ti.template(),
+    attach_offset: ti.template(), handles: ti.template(), tether: ti.template(),
+    tether_length: ti.template(),
+    pairs: ti.template(), params: ti.template(), blocks: ti.template(), nbr: ti.template(),
+    nbr_count: ti.template(), contacts: ti.template(), x_build: ti.template(),
+    spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(),
+    ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
+    coll_i: ti.template(), coll_f: ti.template(), num_colliders, alpha, gravity, h, inv_h,
+    relaxation, read,
+):
+    """The work of :func:`substep_partitioned` but its check; ``stride`` is CHUNK where
+    its loops run in parallel (at the top of a kernel), 1 where they run in a serial loop
+    (:func:`step_frame_serial`): the same operations in the same order per particle."""
+    inv_h2 = inv_h * inv_h
+    num_blocks = blocks.shape[0] - 2
+    n = x.shape[0]
+    for it in ti.static(range(iterations)):
+        for t in range(num_blocks * stride):
+            if t % stride != 0:
+                continue
+            b = t // stride
+            for i in range(blocks[b][0], blocks[b + 1][0]):
+                if ti.static(it == 0):
+                    _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset,
+                             handles, alpha, inv_h, gravity, h)
+                elif ti.static(it - 1 >= contact_from):
+                    x[i] = x[i] + _contact_correction(
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        (read + it - 1 - contact_from) % 2, relaxation)
+            for s in range(blocks[b][1], blocks[b + 1][1]):
+                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+            for i in range(blocks[b][0], blocks[b + 1][0]):
+                _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
+                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
+            if ti.static(it >= contact_from):
+                for i in range(n):
+                    x_seen[i] = x[i]
+    num_spread = boxes.shape[1]
+    for t in range(SPREAD_TASKS * stride):
+        if t % stride != 0:
+            continue
+        q = t // stride
+        for b in range(q * num_spread // SPREAD_TASKS, (q + 1) * num_spread // SPREAD_TASKS):
+            lo = vec3(1e30)
+            hi = vec3(-1e30)
+            for k in range(spread_starts[b], spread_starts[b + 1]):
+                i = spread[k]
+                corr = vec3(0.0)
+                if ti.static(contact_from < iterations):
+                    corr = _contact_correction(
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        (read + iterations - 1 - contact_from) % 2, relaxation)
+                _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
+                                 w, props, room, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                                 num_colliders, inv_h)
+                if ti.static(contact_from < iterations):
+                    lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
+            boxes[DISP_LO, b] = lo
+            boxes[DISP_HI, b] = hi
+
+
 @ti.kernel
 def substep_partitioned(
     iterations: ti.template(),
@@ -800,6 +917,7 @@ def substep_partitioned(
     x_seen: Vec3Arr,
     lam: FArr,
     props: PropsArr,
+    room: Vec4Arr,
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
@@ -851,57 +969,130 @@ def substep_partitioned(
     collider pass) computes its particles' contact corrections from that copy before
     moving them: the same sums, one barrier fewer per iteration.
     """
-    inv_h2 = inv_h * inv_h
-    gravity = vec3(gx, gy, gz)
-    num_blocks = blocks.shape[0] - 2
-    n = x.shape[0]
-    for it in ti.static(range(iterations)):
-        for t in range(num_blocks * CHUNK):
-            if t % CHUNK != 0:
-                continue
-            b = t // CHUNK
-            for i in range(blocks[b][0], blocks[b + 1][0]):
-                if ti.static(it == 0):
-                    _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset,
-                             handles, alpha, inv_h, gravity, h)
-                elif ti.static(it - 1 >= contact_from):
-                    x[i] = x[i] + _contact_correction(
-                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
-                        (read + it - 1 - contact_from) % 2, relaxation)
-            for s in range(blocks[b][1], blocks[b + 1][1]):
-                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
-            for i in range(blocks[b][0], blocks[b + 1][0]):
-                _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
-                _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
-            if ti.static(it >= contact_from):
-                for i in range(n):
-                    x_seen[i] = x[i]
-    num_spread = boxes.shape[1]
-    for t in range(SPREAD_TASKS * CHUNK):
-        if t % CHUNK != 0:
-            continue
-        q = t // CHUNK
-        for b in range(q * num_spread // SPREAD_TASKS, (q + 1) * num_spread // SPREAD_TASKS):
-            lo = vec3(1e30)
-            hi = vec3(-1e30)
-            for k in range(spread_starts[b], spread_starts[b + 1]):
-                i = spread[k]
-                corr = vec3(0.0)
-                if ti.static(contact_from < iterations):
-                    corr = _contact_correction(
-                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
-                        (read + iterations - 1 - contact_from) % 2, relaxation)
-                _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
-                                 w, props, ops, prim_i, prim_f, grid, coll_i, coll_f,
-                                 num_colliders, inv_h)
-                if ti.static(contact_from < iterations):
-                    lo, hi = _add_displacement(i, lo, hi, x, v, x_build, enabled, gravity, h)
-            boxes[DISP_LO, b] = lo
-            boxes[DISP_HI, b] = hi
+    _substep_blocks(CHUNK, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam, props,
+                    room, enabled, attach, attach_offset, handles, tether, tether_length, pairs,
+                    params, blocks, nbr, nbr_count, contacts, x_build, spread, spread_starts,
+                    boxes, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, alpha,
+                    vec3(gx, gy, gz), h, inv_h, relaxation, read)
     result = 0.0
     if ti.static(contact_from < iterations):
         result = _lists_excess(boxes, margin, contact)
     return result
+
+
+@ti.kernel
+def step_frame_serial(
+    iterations: ti.template(),
+    contact_from: ti.template(),
+    first: ti.i32,
+    substeps: ti.i32,
+    lists_state: ti.i32,
+    frame_out: IArr,
+    x: Vec3Arr,
+    v: Vec3Arr,
+    x_prev: Vec3Arr,
+    x_pred: Vec3Arr,
+    w: FArr,
+    x_seen: Vec3Arr,
+    lam: FArr,
+    props: PropsArr,
+    room: Vec4Arr,
+    enabled: IArr,
+    attach: IArr,
+    attach_offset: Vec3Arr,
+    handles: Vec3Arr2,
+    tether: IArr,
+    tether_length: FArr,
+    pairs: IVec2Arr,
+    params: Vec3Arr,
+    blocks: IVec2Arr,
+    nbr: IArr2,
+    nbr_count: IArr,
+    contacts: IArr2,
+    x_build: Vec3Arr,
+    spread: IArr,
+    spread_starts: IArr,
+    boxes: Vec3Arr2,
+    rest: Vec3Arr,
+    radius: FArr,
+    garment: IArr,
+    excl_offsets: IArr,
+    excl_indices: IArr,
+    bucket_of: IArr,
+    bucket_start: IArr,
+    bucket_items: IVec2Arr,
+    bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
+    own_count: IArr,
+    longest: IArr,
+    ops: ti.types.ndarray(),
+    prim_i: ti.types.ndarray(),
+    prim_f: ti.types.ndarray(),
+    grid: ti.types.ndarray(),
+    coll_i: ti.types.ndarray(),
+    coll_f: ti.types.ndarray(),
+    num_colliders: ti.i32,
+    gx: ti.f32,
+    gy: ti.f32,
+    gz: ti.f32,
+    h: ti.f32,
+    inv_h: ti.f32,
+    relaxation: ti.f32,
+    read: ti.i32,
+    margin: ti.f32,
+    contact: ti.f32,
+    cell: ti.f32,
+):
+    """Substeps ``first`` .. ``substeps - 1`` of a frame of :func:`substep_partitioned`
+    substeps, with the neighbour-list checks and builds between them, in one launch on
+    one thread: the same operations in the same order as those launches, without the
+    ~0.3 ms per substep of launches and thread wake-ups (small piles, or one thread).
+
+    ``lists_state``: 0 the lists are invalid (build first), 1 valid (check first), 2 just
+    built. ``read`` is the contact-count row of the frame's first substep (it alternates
+    per contact pass). ``frame_out`` (4,) gets the substep it stopped at (``substeps``:
+    done; less: a build found a list longer than the rows of ``nbr``, so the lists are
+    invalid: grow the rows, build and call again from there with state 2), the state of
+    the lists after it (0 or 1), the builds that fitted, and the longest list built.
+    """
+    gravity = vec3(gx, gy, gz)
+    with_lists = ti.static(contact_from < iterations)
+    passes = iterations - contact_from
+    sub = first
+    check = lists_state == 1
+    valid = lists_state != 0
+    builds = 0
+    most = 0
+    stopped = substeps
+    excess = 0.0
+    while sub < substeps:
+        if ti.static(with_lists):
+            if check:
+                _measure_displacements(1, x, v, x_build, enabled, spread, spread_starts,
+                                       boxes, gravity, h)
+                excess = _lists_excess(boxes, margin, contact)
+                check = False
+            if not valid or excess > 0.0:
+                _build_lists(1, x, x_build, rest, radius, garment, enabled, excl_offsets,
+                             excl_indices, bucket_of, bucket_start, bucket_items,
+                             bucket_points, own_count, nbr, nbr_count, longest, spread,
+                             spread_starts, boxes, cell, margin)
+                most = ti.max(most, longest[0])
+                valid = longest[0] <= nbr.shape[1]
+                if not valid:
+                    stopped = sub
+                    break
+                builds += 1
+        alpha = ti.cast(sub + 1, ti.f32) / ti.cast(substeps, ti.f32)
+        _substep_blocks(1, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam,
+                        props, room, enabled, attach, attach_offset, handles, tether, tether_length,
+                        pairs, params, blocks, nbr, nbr_count, contacts, x_build, spread,
+                        spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                        num_colliders, alpha, gravity, h, inv_h, relaxation,
+                        (read + sub * passes) % 2)
+        if ti.static(with_lists):
+            excess = _lists_excess(boxes, margin, contact)
+        sub += 1
+    frame_out[0] = stopped
+    frame_out[1] = ti.cast(valid, ti.i32)
+    frame_out[2] = builds
+    frame_out[3] = most

@@ -7,7 +7,10 @@ constraints (Gauss-Seidel: colour by colour on many threads, block by block on a
 ``iterations`` rounds, pushes particles out of the SDF colliders with Coulomb friction,
 derives velocities from the position change and damps relative motion along springs.
 Many small substeps with few iterations converge stiff cloth faster than few substeps
-with many iterations, at the same cost. Each substep is one kernel launch.
+with many iterations, at the same cost. Each substep is one kernel launch, or on one CPU
+thread each frame is (:attr:`SpringSchedule.SERIAL`, the same results). Collider pushes
+are skipped for particles that cannot have reached a collider since it was last
+evaluated for them (see :func:`kernels._collide`), again without changing a result.
 
 Cloth contact reads neighbour lists built with a margin and rebuilt only when particles
 near each other may have closed in by more than it (see :func:`kernels.lists_excess`);
@@ -130,12 +133,23 @@ class SpringSchedule(enum.Enum):
         block, then one for the few springs joining blocks: two barriers per iteration
         instead of one per colour (few CPU threads). Uses the Model's springs as they
         were when the Solver was made.
-    AUTO: PARTITIONED on the CPU, COLORED elsewhere.
+    SERIAL: PARTITIONED's blocks one after another on the calling thread, a whole frame
+        (its substeps and the neighbour-list checks and builds between them) in one kernel
+        launch: the same results as PARTITIONED with as many threads, without its ~0.3 ms
+        per substep of launches and thread wake-ups. For one thread, or piles too small
+        to keep several threads busy.
+    AUTO: on the CPU, SERIAL with one thread or below :data:`SERIAL_MAX_PARTICLES`
+        particles, else PARTITIONED; COLORED elsewhere.
     """
 
     AUTO = "auto"
     COLORED = "colored"
     PARTITIONED = "partitioned"
+    SERIAL = "serial"
+
+
+#: Particles below which AUTO runs a CPU Solver on one thread (SpringSchedule.SERIAL).
+SERIAL_MAX_PARTICLES = 2000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,6 +273,8 @@ class Solver:
         self._lists_excess = _Launcher(kernels.lists_excess)
         self._build = _Launcher(kernels.build_neighbors)
         self._measure_particles = _Launcher(kernels.measure_particles)
+        self._step_frame_serial = _Launcher(kernels.step_frame_serial)
+        self._frame_out = ti.ndarray(ti.i32, shape=4)
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
         # The Model's static per-particle arrays in one (see kernels.Props).
@@ -267,8 +283,12 @@ class Solver:
             model.thickness_d.to_numpy()[:n], np.sqrt(model.friction_d.to_numpy()[:n]),
         ])  # fmt: skip
         self._props = _ndarray(props, ti.f32, kernels.Props.n)
+        # Where each particle may move without meeting a collider (kernels._collide): a
+        # cache of the colliders' geometry, so no part of any State or Snapshot.
+        self._room = ti.ndarray(ti.math.vec4, shape=n)
+        self._room_for = None
         self.schedule = self._resolve_schedule()
-        if self.schedule is SpringSchedule.PARTITIONED:
+        if self.schedule in (SpringSchedule.PARTITIONED, SpringSchedule.SERIAL):
             threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
             order, blocks = partition_springs(model.data, BLOCKS_PER_THREAD * threads)
             d = model.data
@@ -280,8 +300,14 @@ class Solver:
     def _resolve_schedule(self) -> SpringSchedule:
         schedule = self.config.spring_schedule
         if schedule is SpringSchedule.AUTO:
-            cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
-            schedule = SpringSchedule.PARTITIONED if cpu else SpringSchedule.COLORED
+            cfg = ti.lang.impl.current_cfg()
+            if cfg.arch not in (ti.x64, ti.arm64):
+                schedule = SpringSchedule.COLORED
+            elif (cfg.cpu_max_num_threads == 1
+                  or self.model.num_particles < SERIAL_MAX_PARTICLES):
+                schedule = SpringSchedule.SERIAL
+            else:
+                schedule = SpringSchedule.PARTITIONED
         return schedule
 
     # ------------------------------------------------------------------------------------
@@ -318,9 +344,19 @@ class Solver:
         tether = control.tether_d if cfg.long_range_attachments else control.no_tether_d
         contact = 2.0 * model.max_contact_radius
         contact_passes = cfg.iterations - contact_from
+        if self._room_for != (id(colliders), colliders.version):  # new, or moved
+            self._room.fill(-1.0)
+            self._room_for = (id(colliders), colliders.version)
         if self._counts_of != id(state_out):
             self._contacts.fill(0)
             self._read, self._counts_of = 0, id(state_out)
+        if self.schedule is SpringSchedule.SERIAL:
+            self._step_serial(x, v, control, tether, contact_from, h, key)
+            self._read = (self._read + cfg.substeps * contact_passes) % 2
+            self.step_count += 1
+            if cfg.check_divergence:
+                self._check_divergence(state_out, control)
+            return
         excess = 0.0
         for sub in range(cfg.substeps):
             if cfg.cloth_contact:
@@ -339,8 +375,8 @@ class Solver:
             if partitioned:
                 excess = self._substep_partitioned(
                     cfg.iterations, contact_from, x, v, self._x_prev, self._x_pred, self._w,
-                    self._dx, self._lam, self._props, control.enabled_d, control.attach_d,
-                    control.attach_offset_d, control.handle_d, tether,
+                    self._dx, self._lam, self._props, self._room, control.enabled_d,
+                    control.attach_d, control.attach_offset_d, control.handle_d, tether,
                     control.tether_length_d, self._pairs, self._params,
                     self._blocks, self._nbr, self._nbr_count, self._contacts, self._x_build,
                     self._spread, self._spread_starts, self._boxes,
@@ -350,7 +386,7 @@ class Solver:
             else:
                 self._substep_colored(
                     self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
-                    self._x_pred, self._w, self._dx, self._lam, self._props,
+                    self._x_pred, self._w, self._dx, self._lam, self._props, self._room,
                     control.enabled_d, control.attach_d, control.attach_offset_d,
                     control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
                     model.spring_params_d, model.color_offsets_d,
@@ -362,6 +398,42 @@ class Solver:
         self.step_count += 1
         if cfg.check_divergence:
             self._check_divergence(state_out, control)
+
+    def _step_serial(self, x, v, control: Control, tether, contact_from: int, h: float,
+                     key) -> None:
+        """One frame of :attr:`SpringSchedule.SERIAL` (see :func:`kernels.step_frame_serial`):
+        one launch, and where a list outgrew its row, a regrowth and a launch on from
+        that substep."""
+        cfg, m = self.config, self.model
+        gx, gy, gz = m.gravity
+        colliders = m.colliders
+        first, lists_state = 0, 1 if self._built_for == key else 0
+        while True:
+            self._step_frame_serial(
+                cfg.iterations, contact_from, first, cfg.substeps, lists_state,
+                self._frame_out, x, v, self._x_prev, self._x_pred, self._w, self._dx,
+                self._lam, self._props, self._room, control.enabled_d, control.attach_d,
+                control.attach_offset_d, control.handle_d, tether, control.tether_length_d,
+                self._pairs, self._params, self._blocks, self._nbr, self._nbr_count,
+                self._contacts, self._x_build, self._spread, self._spread_starts,
+                self._boxes, m.rest_d, m.radius_d, m.garment_d, m.excl_offsets_d,
+                m.excl_indices_d, self._bucket_of, self._bucket_start, self._bucket_items,
+                self._bucket_points, self._own_count, self._longest, *colliders.args,
+                colliders.num_colliders, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
+                self._read, cfg.contact_margin, 2.0 * m.max_contact_radius, self._cell,
+            )  # fmt: skip
+            stopped, valid, builds, longest = (int(a) for a in self._frame_out.to_numpy())
+            self.stats.builds += builds
+            self.stats.longest_list = max(self.stats.longest_list, longest)
+            self._built_for = key if valid else None
+            if stopped >= cfg.substeps:
+                return
+            # A list outgrew its row: grow the rows (the regular build does) and go on.
+            self.stats.regrowths += 1
+            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
+            self._build_neighbors(x, control)
+            self._built_for = key
+            first, lists_state = stopped, 2
 
     def _build_neighbors(self, x, control: Control) -> None:
         """Build the neighbour lists; while a list did not fit its row, grow the rows

@@ -329,6 +329,98 @@ def test_cpu_and_gpu_spring_schedules_agree(ti_cpu):
     assert gap > model.data.contact_radius.min()
 
 
+def test_serial_schedule_gives_the_partitioned_results_bit_for_bit(ti_cpu, monkeypatch):
+    # SERIAL runs PARTITIONED's blocks one after another, a frame per launch, with the
+    # list checks and builds inside the launch: the same operations in the same order.
+    # Lists of 2 slots make builds inside a frame outgrow their rows (the launch stops,
+    # the rows grow, the frame goes on from that substep).
+    from taichi_garment import solver as solver_mod
+
+    for capacity in (solver_mod.INITIAL_NEIGHBOR_CAPACITY, 2):
+        monkeypatch.setattr(solver_mod, "INITIAL_NEIGHBOR_CAPACITY", capacity)
+        runs = {}
+        for schedule in ("partitioned", "serial"):
+            b = tg.ModelBuilder()
+            v0, f0 = grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.05))
+            v1, f1 = grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.12))
+            b.add_cloth(v0, f0)
+            b.add_cloth(v1, f1)
+            b.add_collider(floor())
+            model = b.finalize()
+            state, control = model.state(), model.control()
+            solver = Solver(model, SolverConfig(spring_schedule=schedule))
+            assert solver.schedule.value == schedule
+            run(solver, state, control, 30)
+            runs[schedule] = (state.positions(), state.velocities(), solver.stats)
+        (xp, vp, sp), (xs, vs, ss) = runs["partitioned"], runs["serial"]
+        np.testing.assert_array_equal(xs, xp)
+        np.testing.assert_array_equal(vs, vp)
+        assert ss == sp and ss.builds > 1
+        if capacity == 2:
+            assert ss.regrowths >= 1 and ss.longest_list > 2
+        # the sheets did meet: contact decided the result
+        assert sp.longest_list >= 1
+
+
+def test_collider_rooms_skip_only_what_would_not_move(ti_cpu):
+    # Each particle skips the colliders while within its room (kernels._collide); with
+    # the rooms thrown away before every frame, the drop must end bit for bit the same.
+    # A sheet falls onto a box and the floor and slides off: rooms shrink, grow, run out.
+    from taichi_garment.colliders import Box, Transform
+
+    def drop(forget_rooms):
+        b = tg.ModelBuilder()
+        v, f = grid_cloth(12, 0.5, origin=(-0.1, -0.25, 0.3))
+        b.add_cloth(v, f)
+        b.add_collider(floor())
+        b.add_collider(Collider(Box(half_extents=(0.1, 0.1, 0.1),
+                                    transform=Transform(position=(0.0, 0.0, 0.1)))))
+        model = b.finalize()
+        state, control = model.state(), model.control()
+        solver = Solver(model)
+        for _ in range(60):
+            if forget_rooms:
+                solver._room_for = None
+            solver.step(state, state, control, 1.0 / 60.0)
+        return state.positions()
+
+    kept, forgotten = drop(False), drop(True)
+    np.testing.assert_array_equal(kept, forgotten)
+    assert kept[:, 2].min() > -1e-3  # on the floor, not through it
+
+
+def test_moved_colliders_reach_particles_that_had_room(ti_cpu):
+    # A sheet hangs still, 0.2 m above the floor, in zero gravity: its particles have
+    # room. Moving the floor up through the sheet (ColliderArrays.update) must push it.
+    b = tg.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    v, f = grid_cloth(6, 0.3, origin=(-0.15, -0.15, 0.2))
+    b.add_cloth(v, f)
+    b.add_collider(floor())
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    run(solver, state, control, 5)
+    assert np.allclose(state.positions()[:, 2], 0.2, atol=1e-5)
+    from taichi_garment.colliders import ColliderSet
+
+    thickness = float(model.data.collider_thickness.min())
+    raised = Collider(Plane(normal=(0, 0, 1), offset=0.2 - thickness / 2), friction=0.6)
+    model.colliders.update(ColliderSet.from_colliders([raised]))
+    run(solver, state, control, 1)
+    assert state.positions()[:, 2].min() > 0.2 + thickness / 4
+
+
+def test_auto_schedule_runs_small_cpu_models_serially(ti_cpu):
+    from taichi_garment.solver import SERIAL_MAX_PARTICLES, SpringSchedule
+
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(8, 0.4)
+    b.add_cloth(v, f)
+    model = b.finalize()
+    assert model.num_particles < SERIAL_MAX_PARTICLES
+    assert Solver(model).schedule is SpringSchedule.SERIAL
+
+
 def test_cached_kernel_launch_matches_plain_call(ti_cpu):
     import taichi as ti
 
