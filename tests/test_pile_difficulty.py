@@ -1,0 +1,69 @@
+"""benchmarks/pile_difficulty.py: its summary and its refusals (no pile is built here)."""
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def difficulty():
+    spec = importlib.util.spec_from_file_location(
+        "pile_difficulty", ROOT / "benchmarks" / "pile_difficulty.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _try(reason, grown):
+    return dict(reason=reason, target=0, held=[0], others_grown=grown, wall_s=1.0, sim_s=4.0)
+
+
+def test_summary_counts_success_and_the_stricter_judges(difficulty):
+    records = [
+        dict(garment_scale=0.5, counts=[3, 5], seed=0, garments=4, particles=1000,
+             tries=[_try("success", 0.0), _try("success", 0.07), _try("success", 0.2),
+                    _try("others_dragged_out", 0.6)]),
+        dict(garment_scale=0.5, counts=[3, 5], seed=1, garments=0, particles=0, tries=[],
+             error="could not place a garment"),
+        dict(garment_scale=0.8, counts=[3, 5], seed=0, garments=3, particles=900,
+             tries=[_try("target_touched_floor", 0.0)]),
+    ]
+    rows = difficulty.summarize(records, dragged_fraction=0.25)
+    first, second = rows
+    assert (first["garment_scale"], first["piles"], first["unbuilt_piles"]) == (0.5, 1, 1)
+    assert first["retrievals"] == 4 and first["success"] == pytest.approx(0.75)
+    # at 0.1 the try whose neighbour grew 0.2 fails too; at 0.05 also the one of 0.07
+    assert first["success_if_dragged_fraction"] == {"0.1": 0.5, "0.05": 0.25}
+    lo, hi = first["success_interval"]
+    assert lo < 0.75 < hi
+    assert first["reasons"] == {"success": 3, "others_dragged_out": 1}
+    assert second["success"] == 0.0 and second["reasons"] == {"target_touched_floor": 1}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["washer", "--garment-scales", "5"], "--garment-scales"),
+    (["washer", "--garment-counts", "4-2"], "--garment-counts"),
+    (["washer", "--garment-counts", "x"], "garment count range"),
+    (["washer", "--points", "0"], "--points"),
+    (["washer", "--resolution-scale", "0.1"], "--resolution-scale"),
+])
+def test_bad_settings_are_refused_in_one_line(difficulty, tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        difficulty.main([*argv, "--out", str(tmp_path / "run")])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_another_runs_records_are_refused(difficulty, tmp_path, capsys):
+    (tmp_path / "records.json").write_text(json.dumps([dict(
+        garment_scale=0.5, counts=[3, 5], seed=0, garments=3, particles=1, tries=[],
+        settings=dict(scene="sofa", points=6, resolution_scale=2.0))]))
+    with pytest.raises(SystemExit) as e:
+        difficulty.main(["washer", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert "another run" in capsys.readouterr().err
