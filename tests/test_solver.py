@@ -300,7 +300,8 @@ def test_auto_arch_starts_without_crashing():
     assert out.stdout.strip().splitlines()[-1] in {a.value for a in tg.Arch}
 
 
-def _two_sheet_drop(schedule, frames=45):
+def _two_sheets_dropped(schedule, frames=45):
+    """(model, state, solver) after two stacked sheets fell ``frames`` frames on a floor."""
     b = tg.ModelBuilder()
     v0, f0 = grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.05))
     v1, f1 = grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.12))
@@ -311,6 +312,11 @@ def _two_sheet_drop(schedule, frames=45):
     state, control = model.state(), model.control()
     solver = Solver(model, SolverConfig(spring_schedule=schedule))
     run(solver, state, control, frames)
+    return model, state, solver
+
+
+def _two_sheet_drop(schedule, frames=45):
+    model, state, _ = _two_sheets_dropped(schedule, frames)
     return model, state.positions()
 
 
@@ -340,17 +346,8 @@ def test_serial_schedule_gives_the_partitioned_results_bit_for_bit(ti_cpu, monke
         monkeypatch.setattr(solver_mod, "INITIAL_NEIGHBOR_CAPACITY", capacity)
         runs = {}
         for schedule in ("partitioned", "serial"):
-            b = tg.ModelBuilder()
-            v0, f0 = grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.05))
-            v1, f1 = grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.12))
-            b.add_cloth(v0, f0)
-            b.add_cloth(v1, f1)
-            b.add_collider(floor())
-            model = b.finalize()
-            state, control = model.state(), model.control()
-            solver = Solver(model, SolverConfig(spring_schedule=schedule))
+            _, state, solver = _two_sheets_dropped(schedule, frames=30)
             assert solver.schedule.value == schedule
-            run(solver, state, control, 30)
             runs[schedule] = (state.positions(), state.velocities(), solver.stats)
         (xp, vp, sp), (xs, vs, ss) = runs["partitioned"], runs["serial"]
         np.testing.assert_array_equal(xs, xp)
