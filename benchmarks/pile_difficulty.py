@@ -5,7 +5,9 @@
 
 A learned policy can only beat random where random fails often (the paper's GPT-4o,
 which it says picks near-random points, succeeds 0.38-0.46 of the time). Per pile setting
-(each ``--garment-scales`` value with each ``--garment-counts`` range) and pile seed
+(each ``--garment-scales`` value with each ``--garment-counts`` range and each
+``--grasp-radii`` value: how far from the grasp point cloth of any garment is held) and pile
+seed
 ``seed .. seed + piles - 1``, the pile is built and ``--points`` random points of its
 observed cloud (the random policy) are retrieved, each from the same snapshot. Printed per
 setting: particles, success under the scene's judge with its 95 % Wilson interval, the
@@ -42,19 +44,25 @@ def _counts(text: str) -> tuple[int, int]:
 
 
 def study_pile(scene: str, *, garment_scale: float, counts: tuple[int, int], seed: int,
-               points: int, resolution_scale: float) -> dict:
+               points: int, resolution_scale: float, grasp_radius: float) -> dict:
     """Build one pile and retrieve at ``points`` random observed points from its snapshot."""
+    import dataclasses
+
     from scenes.config import get_scene
     from scenes.env import GarmentPileEnv
     from scenes.pile import PileError
 
-    config = get_scene(scene).replace(garment_scale=garment_scale, num_garments=counts)
+    config = get_scene(scene)
+    config = config.replace(
+        garment_scale=garment_scale, num_garments=counts,
+        retrieval=dataclasses.replace(config.retrieval, grasp_radius=grasp_radius))
     t0 = time.perf_counter()
     env = GarmentPileEnv(config, seed=seed, resolution_scale=resolution_scale)
     try:
         obs = env.reset()
     except PileError as e:  # no acceptable pile in the scene's attempts: a finding too
-        return dict(garment_scale=garment_scale, counts=list(counts), seed=seed, garments=0,
+        return dict(garment_scale=garment_scale, counts=list(counts), seed=seed,
+                    grasp_radius=grasp_radius, garments=0,
                     particles=0, build_s=time.perf_counter() - t0, tries=[], error=str(e))
     build_s = time.perf_counter() - t0
     snap = env.snapshot()
@@ -75,24 +83,33 @@ def study_pile(scene: str, *, garment_scale: float, counts: tuple[int, int], see
             wall_s=time.perf_counter() - t, sim_s=out.sim_time,
         ))  # fmt: skip
     return dict(garment_scale=garment_scale, counts=list(counts), seed=seed,
-                garments=env.pile.num_garments, particles=env.pile.model.num_particles,
+                grasp_radius=grasp_radius, garments=env.pile.num_garments,
+                particles=env.pile.model.num_particles,
                 build_s=build_s, tries=tries)
 
 
-def summarize(records: list[dict], dragged_fraction: float) -> list[dict]:
-    """Per setting: retrievals, success (scene judge and stricter ones), reasons."""
+def _key(record: dict, default_grasp: float) -> tuple:
+    return (record["garment_scale"], tuple(record["counts"]),
+            record.get("grasp_radius", default_grasp))
+
+
+def summarize(records: list[dict], dragged_fraction: float,
+              default_grasp: float = 0.02) -> list[dict]:
+    """Per setting: retrievals, success (scene judge and stricter ones), reasons. Records
+    without a grasp radius had ``default_grasp`` m (the scene's)."""
     from affordance.evaluation.stats import wilson_interval
 
     settings: dict[tuple, list[dict]] = {}
     for r in records:
-        settings.setdefault((r["garment_scale"], tuple(r["counts"])), []).append(r)
+        settings.setdefault(_key(r, default_grasp), []).append(r)
     rows = []
-    for (scale, counts), all_recs in sorted(settings.items()):
+    for (scale, counts, grasp), all_recs in sorted(settings.items()):
         recs = [r for r in all_recs if "error" not in r]
         tries = [t for r in recs for t in r["tries"]]
         n = len(tries)
         if n == 0:
-            rows.append(dict(garment_scale=scale, counts=list(counts), piles=0,
+            rows.append(dict(garment_scale=scale, counts=list(counts), grasp_radius=grasp,
+                             piles=0,
                              unbuilt_piles=len(all_recs), retrievals=0))
             continue
         wins = [t["reason"] == "success" for t in tries]
@@ -104,7 +121,7 @@ def summarize(records: list[dict], dragged_fraction: float) -> list[dict]:
             for f in STRICTER if f < dragged_fraction
         }  # fmt: skip
         rows.append(dict(
-            garment_scale=scale, counts=list(counts), piles=len(recs),
+            garment_scale=scale, counts=list(counts), grasp_radius=grasp, piles=len(recs),
             unbuilt_piles=len(all_recs) - len(recs), retrievals=n,
             particles_median=float(np.median([r["particles"] for r in recs])),
             garments_mean=float(np.mean([r["garments"] for r in recs])),
@@ -124,6 +141,8 @@ def main(argv=None) -> int:
                    help="garment size factors to try (default: the scene's)")
     p.add_argument("--garment-counts", type=_counts, nargs="+", default=None,
                    help="garment count ranges LO-HI to try (default: the scene's)")
+    p.add_argument("--grasp-radii", type=float, nargs="+", default=None,
+                   help="grasp radii (m) to try (default: the scene's)")
     p.add_argument("--piles", type=int, default=3, help="pile seeds per setting (default 3)")
     p.add_argument("--points", type=int, default=6, help="random retrievals per pile")
     p.add_argument("--seed", type=int, default=0, help="first pile seed")
@@ -136,6 +155,9 @@ def main(argv=None) -> int:
     scene = get_scene(args.scene)
     scales = args.garment_scales or [scene.garment_scale]
     counts = args.garment_counts or [scene.num_garments]
+    grasps = args.grasp_radii or [scene.retrieval.grasp_radius]
+    if not all(0 < g < 0.2 for g in grasps):
+        p.error("--grasp-radii must be in (0, 0.2) m")
     g_lo, g_hi = GARMENT_COUNT_RANGE
     if not all(0.2 <= s <= 2.0 for s in scales):
         p.error("--garment-scales must be in [0.2, 2]")
@@ -153,10 +175,11 @@ def main(argv=None) -> int:
                     resolution_scale=args.resolution_scale)
     if records and any(r.get("settings") != settings for r in records):
         p.error(f"{path} holds another run's records (other scene, points or resolution)")
-    done = {(r["garment_scale"], tuple(r["counts"]), r["seed"]) for r in records}
-    todo = [(s, tuple(c), seed) for s in scales for c in counts
+    default_grasp = scene.retrieval.grasp_radius
+    done = {(*_key(r, default_grasp), r["seed"]) for r in records}
+    todo = [(s, tuple(c), g, seed) for s in scales for c in counts for g in grasps
             for seed in range(args.seed, args.seed + args.piles)
-            if (s, tuple(c), seed) not in done]  # fmt: skip
+            if (s, tuple(c), g, seed) not in done]  # fmt: skip
 
     import taichi_garment as tg
     from taichi_garment.atomic import atomic_write_text
@@ -165,27 +188,30 @@ def main(argv=None) -> int:
     tg.init(args.arch)
     out.mkdir(parents=True, exist_ok=True)
     meter = bar("piles", total=len(todo), unit="pile") if todo else None
-    for scale, count, seed in todo:
+    for scale, count, grasp, seed in todo:
         record = study_pile(args.scene, garment_scale=scale, counts=count, seed=seed,
-                            points=args.points, resolution_scale=args.resolution_scale)
+                            points=args.points, resolution_scale=args.resolution_scale,
+                            grasp_radius=grasp)
         records.append(dict(record, settings=settings))
         atomic_write_text(path, json.dumps(records, indent=1))
         meter.update(1)
     if meter is not None:
         meter.close()
-    rows = summarize(records, scene.judge.dragged_fraction)
+    rows = summarize(records, scene.judge.dragged_fraction, default_grasp)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     for r in rows:
         if not r["retrievals"]:
             print(f"{args.scene} garment_scale {r['garment_scale']:g}, garments "
-                  f"{r['counts'][0]}-{r['counts'][1]}: no pile built ({r['unbuilt_piles']})")
+                  f"{r['counts'][0]}-{r['counts'][1]}, grasp {r['grasp_radius']:g} m: no "
+                  f"pile built ({r['unbuilt_piles']})")
             continue
         lo, hi = r["success_interval"]
         stricter = ", ".join(f"{v:.2f} at {k}" for k, v in r["success_if_dragged_fraction"].items())
         print(f"{args.scene} garment_scale {r['garment_scale']:g}, garments "
-              f"{r['counts'][0]}-{r['counts'][1]} ({r['garments_mean']:.1f} mean, "
+              f"{r['counts'][0]}-{r['counts'][1]}, grasp {r['grasp_radius']:g} m "
+              f"({r['garments_mean']:.1f} garments mean, "
               f"{r['particles_median']:.0f} particles): random success {r['success']:.2f} "
               f"[{lo:.2f}, {hi:.2f}] of {r['retrievals']} in {r['piles']} piles "
               f"({r['unbuilt_piles']} not built); "

@@ -42,6 +42,11 @@ def test_summary_counts_success_and_the_stricter_judges(difficulty):
     assert lo < 0.75 < hi
     assert first["reasons"] == {"success": 3, "others_dragged_out": 1}
     assert second["success"] == 0.0 and second["reasons"] == {"target_touched_floor": 1}
+    # a record that names its grasp radius is a setting of its own
+    wider = dict(records[0], grasp_radius=0.04)
+    rows = difficulty.summarize([*records, wider], dragged_fraction=0.25)
+    assert [(r["garment_scale"], r["grasp_radius"]) for r in rows] == [
+        (0.5, 0.02), (0.5, 0.04), (0.8, 0.02)]
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -50,6 +55,7 @@ def test_summary_counts_success_and_the_stricter_judges(difficulty):
     (["washer", "--garment-counts", "x"], "garment count range"),
     (["washer", "--points", "0"], "--points"),
     (["washer", "--resolution-scale", "0.1"], "--resolution-scale"),
+    (["washer", "--grasp-radii", "0"], "--grasp-radii"),
 ])
 def test_bad_settings_are_refused_in_one_line(difficulty, tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as e:
