@@ -29,6 +29,10 @@ import time
 
 import numpy as np
 
+# Run as a script, this folder comes first on the path, and its affordance.py would hide
+# the affordance package.
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
 STRICTER = (0.1, 0.05)
 """The stricter ``dragged_fraction`` values reported beside the scene's."""
 
