@@ -73,3 +73,21 @@ def test_another_runs_records_are_refused(difficulty, tmp_path, capsys):
         difficulty.main(["washer", "--out", str(tmp_path)])
     assert e.value.code == 2
     assert "another run" in capsys.readouterr().err
+
+
+def test_a_finished_run_prints_its_summary_as_a_script(tmp_path):
+    # Run as a script (benchmarks/ first on the path, where affordance.py would hide the
+    # package); every pile is recorded already, so nothing is built.
+    import subprocess
+    import sys
+
+    (tmp_path / "records.json").write_text(json.dumps([dict(
+        garment_scale=0.5, counts=[3, 5], seed=0, grasp_radius=0.02, garments=4,
+        particles=1000, build_s=1.0, tries=[_try("success", 0.0), _try("success", 0.3)],
+        settings=dict(scene="washer", points=2, resolution_scale=2.0))]))
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "pile_difficulty.py"), "washer",
+         "--piles", "1", "--points", "2", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "random success 1.00" in out.stdout and "0.50 at 0.1" in out.stdout
