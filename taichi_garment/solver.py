@@ -329,7 +329,6 @@ class Solver:
             control.handle_d.from_numpy(handles)
         x, v = state_out.x, state_out.v
         h = dt / cfg.substeps
-        gx, gy, gz = model.gravity
         colliders = model.colliders
         # Lists stay valid while no two particles near each other can have closed in by
         # more than the margin by the next substep's contact passes (checked on where a
@@ -340,23 +339,30 @@ class Solver:
         contact_from = cfg.iterations
         if cfg.cloth_contact:
             contact_from -= cfg.contact_iterations or cfg.iterations
-        partitioned = self.schedule is SpringSchedule.PARTITIONED
         tether = control.tether_d if cfg.long_range_attachments else control.no_tether_d
-        contact = 2.0 * model.max_contact_radius
-        contact_passes = cfg.iterations - contact_from
         if self._room_for != (id(colliders), colliders.version):  # new, or moved
             self._room.fill(-1.0)
             self._room_for = (id(colliders), colliders.version)
         if self._counts_of != id(state_out):
             self._contacts.fill(0)
             self._read, self._counts_of = 0, id(state_out)
-        if self.schedule is SpringSchedule.SERIAL:
-            self._step_serial(x, v, control, tether, contact_from, h, key)
-            self._read = (self._read + cfg.substeps * contact_passes) % 2
-            self.step_count += 1
-            if cfg.check_divergence:
-                self._check_divergence(state_out, control)
-            return
+        step_frame = (self._step_serial if self.schedule is SpringSchedule.SERIAL
+                      else self._step_substeps)
+        step_frame(x, v, control, tether, contact_from, h, key)
+        self.step_count += 1
+        if cfg.check_divergence:
+            self._check_divergence(state_out, control)
+
+    def _step_substeps(self, x, v, control: Control, tether, contact_from: int, h: float,
+                       key) -> None:
+        """One frame of the PARTITIONED or COLORED schedule: a launch per substep, with the
+        neighbour-list checks and builds between them."""
+        cfg, model = self.config, self.model
+        gx, gy, gz = model.gravity
+        colliders = model.colliders
+        partitioned = self.schedule is SpringSchedule.PARTITIONED
+        contact = 2.0 * model.max_contact_radius
+        contact_passes = cfg.iterations - contact_from
         excess = 0.0
         for sub in range(cfg.substeps):
             if cfg.cloth_contact:
@@ -395,9 +401,6 @@ class Solver:
                     cfg.contact_relaxation, self._read,
                 )  # fmt: skip
             self._read = (self._read + contact_passes) % 2
-        self.step_count += 1
-        if cfg.check_divergence:
-            self._check_divergence(state_out, control)
 
     def _step_serial(self, x, v, control: Control, tether, contact_from: int, h: float,
                      key) -> None:
@@ -427,6 +430,8 @@ class Solver:
             self.stats.longest_list = max(self.stats.longest_list, longest)
             self._built_for = key if valid else None
             if stopped >= cfg.substeps:
+                # each substep's contact passes flipped the count row (see the kernel)
+                self._read = (self._read + cfg.substeps * (cfg.iterations - contact_from)) % 2
                 return
             # A list outgrew its row: grow the rows (the regular build does) and go on.
             self.stats.regrowths += 1
