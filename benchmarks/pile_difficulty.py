@@ -22,6 +22,8 @@ an interrupted run resumes without redoing or losing a pile. Progress goes to st
 from __future__ import annotations
 
 import argparse
+import collections
+import dataclasses
 import json
 import pathlib
 import sys
@@ -47,19 +49,24 @@ def _counts(text: str) -> tuple[int, int]:
     return pair
 
 
-def study_pile(scene: str, *, garment_scale: float, counts: tuple[int, int], seed: int,
-               points: int, resolution_scale: float, grasp_radius: float) -> dict:
-    """Build one pile and retrieve at ``points`` random observed points from its snapshot."""
-    import dataclasses
+def setting_config(scene, garment_scale: float, counts: tuple[int, int],
+                   grasp_radius: float):
+    """``scene`` (a SceneConfig) with these garments and grasp; ValueError if the scene's
+    config refuses them."""
+    return scene.replace(
+        garment_scale=garment_scale, num_garments=counts,
+        retrieval=dataclasses.replace(scene.retrieval, grasp_radius=grasp_radius))
 
-    from scenes.config import get_scene
+
+def study_pile(config, *, seed: int, points: int, resolution_scale: float) -> dict:
+    """Build one pile of ``config`` (a SceneConfig) and retrieve at ``points`` random
+    observed points from its snapshot."""
     from scenes.env import GarmentPileEnv
     from scenes.pile import PileError
 
-    config = get_scene(scene)
-    config = config.replace(
-        garment_scale=garment_scale, num_garments=counts,
-        retrieval=dataclasses.replace(config.retrieval, grasp_radius=grasp_radius))
+    garment_scale = config.garment_scale
+    counts = config.num_garments
+    grasp_radius = config.retrieval.grasp_radius
     t0 = time.perf_counter()
     env = GarmentPileEnv(config, seed=seed, resolution_scale=resolution_scale)
     try:
@@ -92,20 +99,18 @@ def study_pile(scene: str, *, garment_scale: float, counts: tuple[int, int], see
                 build_s=build_s, tries=tries)
 
 
-def _key(record: dict, default_grasp: float) -> tuple:
-    return (record["garment_scale"], tuple(record["counts"]),
-            record.get("grasp_radius", default_grasp))
+def _setting(record: dict) -> tuple:
+    """(garment scale, garment count range, grasp radius m) of a pile record."""
+    return record["garment_scale"], tuple(record["counts"]), record["grasp_radius"]
 
 
-def summarize(records: list[dict], dragged_fraction: float,
-              default_grasp: float = 0.02) -> list[dict]:
-    """Per setting: retrievals, success (scene judge and stricter ones), reasons. Records
-    without a grasp radius had ``default_grasp`` m (the scene's)."""
+def summarize(records: list[dict], dragged_fraction: float) -> list[dict]:
+    """Per setting: retrievals, success (scene judge and stricter ones), reasons."""
     from affordance.evaluation.stats import wilson_interval
 
     settings: dict[tuple, list[dict]] = {}
     for r in records:
-        settings.setdefault(_key(r, default_grasp), []).append(r)
+        settings.setdefault(_setting(r), []).append(r)
     rows = []
     for (scale, counts, grasp), all_recs in sorted(settings.items()):
         recs = [r for r in all_recs if "error" not in r]
@@ -117,9 +122,7 @@ def summarize(records: list[dict], dragged_fraction: float,
                              unbuilt_piles=len(all_recs), retrievals=0))
             continue
         wins = [t["reason"] == "success" for t in tries]
-        reasons: dict[str, int] = {}
-        for t in tries:
-            reasons[t["reason"]] = reasons.get(t["reason"], 0) + 1
+        reasons = dict(collections.Counter(t["reason"] for t in tries))
         stricter = {
             str(f): sum(w and t["others_grown"] <= f for w, t in zip(wins, tries)) / n
             for f in STRICTER if f < dragged_fraction
@@ -137,7 +140,7 @@ def summarize(records: list[dict], dragged_fraction: float,
 
 
 def main(argv=None) -> int:
-    from scenes.config import GARMENT_COUNT_RANGE, get_scene, pile_settings_problem, scene_names
+    from scenes.config import get_scene, pile_settings_problem, scene_names
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scene", choices=scene_names())
@@ -160,13 +163,18 @@ def main(argv=None) -> int:
     scales = args.garment_scales or [scene.garment_scale]
     counts = args.garment_counts or [scene.num_garments]
     grasps = args.grasp_radii or [scene.retrieval.grasp_radius]
-    if not all(0 < g < 0.2 for g in grasps):
-        p.error("--grasp-radii must be in (0, 0.2) m")
-    g_lo, g_hi = GARMENT_COUNT_RANGE
-    if not all(0.2 <= s <= 2.0 for s in scales):
-        p.error("--garment-scales must be in [0.2, 2]")
-    if not all(g_lo <= lo <= hi <= g_hi for lo, hi in counts):
-        p.error(f"--garment-counts must be ranges within [{g_lo}, {g_hi}]")
+    # The scene's config checks each setting (one home for each range).
+    defaults = (scene.garment_scale, scene.num_garments, scene.retrieval.grasp_radius)
+    for axis, (flag, values) in enumerate(
+            (("--garment-scales", scales), ("--garment-counts", counts),
+             ("--grasp-radii", grasps))):
+        for value in values:
+            setting = list(defaults)
+            setting[axis] = value
+            try:
+                setting_config(scene, *setting)
+            except ValueError as e:
+                p.error(f"{flag}: {e}")
     if args.piles < 1 or args.points < 1 or args.seed < 0:
         p.error("--piles and --points must be >= 1, --seed >= 0")
     problem = pile_settings_problem(resolution_scale=args.resolution_scale)
@@ -174,13 +182,15 @@ def main(argv=None) -> int:
         p.error(problem)
     out = pathlib.Path(args.out)
     path = out / "records.json"
-    records = json.loads(path.read_text()) if path.exists() else []
+    try:
+        records = json.loads(path.read_text()) if path.exists() else []
+    except (OSError, json.JSONDecodeError) as e:
+        p.error(f"cannot read {path}: {e}")
     settings = dict(scene=args.scene, points=args.points,
                     resolution_scale=args.resolution_scale)
     if records and any(r.get("settings") != settings for r in records):
         p.error(f"{path} holds another run's records (other scene, points or resolution)")
-    default_grasp = scene.retrieval.grasp_radius
-    done = {(*_key(r, default_grasp), r["seed"]) for r in records}
+    done = {(*_setting(r), r["seed"]) for r in records}
     todo = [(s, tuple(c), g, seed) for s in scales for c in counts for g in grasps
             for seed in range(args.seed, args.seed + args.piles)
             if (s, tuple(c), g, seed) not in done]  # fmt: skip
@@ -193,15 +203,14 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     meter = bar("piles", total=len(todo), unit="pile") if todo else None
     for scale, count, grasp, seed in todo:
-        record = study_pile(args.scene, garment_scale=scale, counts=count, seed=seed,
-                            points=args.points, resolution_scale=args.resolution_scale,
-                            grasp_radius=grasp)
+        record = study_pile(setting_config(scene, scale, count, grasp), seed=seed,
+                            points=args.points, resolution_scale=args.resolution_scale)
         records.append(dict(record, settings=settings))
         atomic_write_text(path, json.dumps(records, indent=1))
         meter.update(1)
     if meter is not None:
         meter.close()
-    rows = summarize(records, scene.judge.dragged_fraction, default_grasp)
+    rows = summarize(records, scene.judge.dragged_fraction)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0

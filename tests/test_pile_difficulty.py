@@ -24,13 +24,13 @@ def _try(reason, grown):
 
 def test_summary_counts_success_and_the_stricter_judges(difficulty):
     records = [
-        dict(garment_scale=0.5, counts=[3, 5], seed=0, garments=4, particles=1000,
-             tries=[_try("success", 0.0), _try("success", 0.07), _try("success", 0.2),
-                    _try("others_dragged_out", 0.6)]),
-        dict(garment_scale=0.5, counts=[3, 5], seed=1, garments=0, particles=0, tries=[],
-             error="could not place a garment"),
-        dict(garment_scale=0.8, counts=[3, 5], seed=0, garments=3, particles=900,
-             tries=[_try("target_touched_floor", 0.0)]),
+        dict(garment_scale=0.5, counts=[3, 5], seed=0, grasp_radius=0.02, garments=4,
+             particles=1000, tries=[_try("success", 0.0), _try("success", 0.07),
+                                    _try("success", 0.2), _try("others_dragged_out", 0.6)]),
+        dict(garment_scale=0.5, counts=[3, 5], seed=1, grasp_radius=0.02, garments=0,
+             particles=0, tries=[], error="could not place a garment"),
+        dict(garment_scale=0.8, counts=[3, 5], seed=0, grasp_radius=0.02, garments=3,
+             particles=900, tries=[_try("target_touched_floor", 0.0)]),
     ]
     rows = difficulty.summarize(records, dragged_fraction=0.25)
     first, second = rows
@@ -67,12 +67,20 @@ def test_bad_settings_are_refused_in_one_line(difficulty, tmp_path, capsys, argv
 
 def test_another_runs_records_are_refused(difficulty, tmp_path, capsys):
     (tmp_path / "records.json").write_text(json.dumps([dict(
-        garment_scale=0.5, counts=[3, 5], seed=0, garments=3, particles=1, tries=[],
-        settings=dict(scene="sofa", points=6, resolution_scale=2.0))]))
+        garment_scale=0.5, counts=[3, 5], seed=0, grasp_radius=0.02, garments=3,
+        particles=1, tries=[], settings=dict(scene="sofa", points=6, resolution_scale=2.0))]))
     with pytest.raises(SystemExit) as e:
         difficulty.main(["washer", "--out", str(tmp_path)])
     assert e.value.code == 2
     assert "another run" in capsys.readouterr().err
+
+
+def test_unreadable_records_are_refused_in_one_line(difficulty, tmp_path, capsys):
+    (tmp_path / "records.json").write_text('[{"garment_scale": 0.5, "cou')
+    with pytest.raises(SystemExit) as e:
+        difficulty.main(["washer", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert "cannot read" in capsys.readouterr().err
 
 
 def test_a_finished_run_prints_its_summary_as_a_script(tmp_path):
