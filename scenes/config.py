@@ -248,7 +248,12 @@ class RetrievalConfig:
     are the scene's :class:`JudgeConfig`.
 
     Attributes:
-        grasp_radius: m; every particle this close to the grasp point is attached.
+        grasp_radius: m between cloth surfaces; every particle whose surface is this close
+            to the grasped particle's is attached (its centre within grasp_radius plus the
+            contact distance of the two, see ``Control.grasp(between_surfaces=True)``).
+            Layers rest one contact distance apart (~2 cm at ``--resolution-scale 2``,
+            the paper's PhysX ~8 mm), so a radius between centres would reach the layer
+            below in the paper and never here; between surfaces it does in both.
         snap_distance: m; an action point farther than this from every garment grasps
             nothing.
         speed: gripper speed, m/s.

@@ -321,14 +321,16 @@ class GarmentPileEnv:
         return x[nearest]
 
     def _grasp(self, grasp: np.ndarray) -> tuple[int, tuple[int, ...]]:
-        """Attach every particle within the grasp radius; the target (the garment of the
-        snapped particle) and every garment held."""
+        """Attach every particle within the grasp radius of the grasp point's cloth surface
+        (any garment: a grasp reaches into the layer below, as the paper's does); the
+        target (the garment of the snapped particle) and every garment held."""
         pile = self._pile()
         model, x = pile.model, pile.state.positions().astype(np.float64)
         nearest = int(np.argmin(np.linalg.norm(x - grasp, axis=1)))
         target = int(model.data.particle_garment[nearest])
         held_particles = pile.control.grasp(self._gripper, pile.state, grasp,
-                                            self.config.retrieval.grasp_radius)
+                                            self.config.retrieval.grasp_radius,
+                                            between_surfaces=True)
         held = tuple(sorted(set(model.data.particle_garment[held_particles].tolist())))
         return target, held
 

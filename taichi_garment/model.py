@@ -224,8 +224,16 @@ class Control:
         self.grippers.append(g)
         return g
 
-    def grasp(self, gripper: Gripper, state: State, point, radius: float) -> np.ndarray:
+    def grasp(self, gripper: Gripper, state: State, point, radius: float, *,
+              between_surfaces: bool = False) -> np.ndarray:
         """Attach every enabled particle within ``radius`` m of ``point`` (any garment).
+
+        ``between_surfaces``: ``radius`` is a distance between cloth surfaces, not between
+        particle centres: a particle q is attached when its centre is within
+        ``radius + 2 max(r_p, r_q)`` of ``point``, p being the enabled particle nearest
+        ``point`` and r the particles' contact radii. Layers in contact rest that contact
+        distance apart, so the grasp reaches the same layers whatever the contact
+        thickness (as :func:`scenes.judge.support_relation` adds the contact radii).
 
         The handle jumps to ``point``. Returns the attached particle indices.
         """
@@ -235,7 +243,13 @@ class Control:
             raise ValueError("grasp point must be finite")
         x = state.positions().astype(np.float64)
         enabled = self.garment_enabled[self.model.data.particle_garment]
-        near = np.flatnonzero((np.linalg.norm(x - point, axis=1) <= radius) & enabled)
+        distance = np.linalg.norm(x - point, axis=1)
+        reach = np.full(len(x), radius)
+        if between_surfaces and enabled.any():
+            contact_radius = self.model.data.contact_radius.astype(np.float64)
+            nearest = np.flatnonzero(enabled)[np.argmin(distance[enabled])]
+            reach = radius + 2.0 * np.maximum(contact_radius[nearest], contact_radius)
+        near = np.flatnonzero((distance <= reach) & enabled)
         self.release(gripper)
         gripper.position = point.copy()
         gripper.active = near.size > 0

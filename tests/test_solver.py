@@ -207,6 +207,30 @@ def test_grasp_takes_particles_of_any_garment(ti_cpu):
     assert garments == {0, 1}
 
 
+def test_grasp_between_surfaces_reaches_the_layer_below(ti_cpu):
+    # Two sheets one contact distance apart: a 5 mm grasp between particle centres holds
+    # the top sheet only; between cloth surfaces it reaches the sheet it rests on, and
+    # not a third sheet a further contact distance down.
+    b = tg.ModelBuilder()
+    v, f = grid_cloth(8, 0.2, origin=(-0.1, -0.1, 0.0))
+    for layer in range(3):
+        b.add_cloth(v + (0, 0, -layer * 0.02), f)
+    model = b.finalize()
+    gap = 2.0 * float(model.data.contact_radius.max())
+    b = tg.ModelBuilder()
+    for layer in range(3):
+        b.add_cloth(v + (0, 0, -layer * gap), f)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    gripper = control.add_gripper()
+    top = state.positions()[model.garment_slice(0)][20]
+    centres = control.grasp(gripper, state, top, radius=0.005)
+    surfaces = control.grasp(gripper, state, top, radius=0.005, between_surfaces=True)
+    assert set(model.data.particle_garment[centres].tolist()) == {0}
+    assert set(model.data.particle_garment[surfaces].tolist()) == {0, 1}
+    assert centres.size < surfaces.size
+
+
 def test_snapshot_restore_is_bit_identical(ti_cpu):
     b = tg.ModelBuilder()
     v, f = grid_cloth(14, 0.3, origin=(-0.15, -0.15, 0.1))
