@@ -5,7 +5,7 @@ CLI::
     python -m affordance.evaluate --scene washer|sofa|basket|all --policy NAME [NAME ...]
         --episodes E --seed S [--checkpoints DIR] [--out renders/eval] [--garments K]
         [--resolution M | --resolution-scale X] [--held-out-category NAME | --novel-shapes]
-        [--figures]
+        [--figures] [--workers W]
 
 Pile seeds. Episode ``i`` of a run with seed ``S`` evaluates pile ``10**6 + S*1000 + i``
 (``--novel-shapes``: ``2*10**6 + S*1000 + i``), with ``0 <= S < 1000`` and ``E <= 1000``, so
@@ -15,8 +15,13 @@ to 63-bit seeds, which land in the 2*10**6 evaluation seeds with probability
 2*10**6 / 2**63 (about 2e-13) each, under 1e-6 for a million training piles; small integers
 below 10**6 are left to ad-hoc and test piles. Every policy meets the same piles: a
 pile is built once per episode, snapshotted, and restored before each policy, and each
-policy's random stream for episode ``i`` is seeded by ``(S, scene, i)`` alone, so the order
-of ``--policy`` names changes nothing.
+policy's random stream on pile ``10**6 + S*1000 + i`` is seeded by ``(S, scene, i)`` alone,
+so neither the order of ``--policy`` names nor ``--workers`` changes anything.
+
+Long runs. ``--workers W`` runs W piles at once, one process each. Every finished pile is
+kept in ``.<out>.partial/`` beside ``--out`` (:mod:`affordance.evaluation.journal`); an
+interrupted run, rerun with the same settings and checkpoints, goes on from there, and the
+folder is deleted once the report is in place.
 
 Splits. Garment shapes are generated from the pile seed, so held-out pile seeds are new
 piles *and* new garment shapes of the seen categories: the default split is already "novel
@@ -65,6 +70,7 @@ from .evaluation.checkpoints import (
 from .evaluation.config import (
     EVAL_SEED_BASE,
     MAX_ROUNDS,
+    MAX_WORKERS,
     SEEDS_PER_RUN,
     EvalConfig,
     EvalError,
@@ -72,6 +78,7 @@ from .evaluation.config import (
     eval_pile_seed,
 )
 from .evaluation.episodes import EpisodeEnd, run_episode
+from .evaluation.journal import EpisodeJournal, journal_path, run_fingerprint
 from .evaluation.report import FORMAT, FORMAT_VERSION, EvalReport, format_table, write_report
 from .evaluation.run import evaluate
 from .evaluation.stats import Z95, summarise, wilson_interval
@@ -91,6 +98,7 @@ __all__ = [
     "EvalConfig",
     "EvalError",
     "EvalReport",
+    "EpisodeJournal",
     "PolicyFactory",
     "eval_pile_seed",
     "wilson_interval",
@@ -140,7 +148,8 @@ def _parser() -> argparse.ArgumentParser:
     add_seed_argument(p, default=default("seed"), hi=EVAL_SEED_BASE // SEEDS_PER_RUN - 1,
                       help="run seed S in [0, 1000) (default %(default)s)")
     p.add_argument("--checkpoints", metavar="DIR",
-                   help="DIR/<scene>/<online|offline>/<module>.pt (or <module>/best.pt)")
+                   help="DIR/<scene>/<online|offline>/<module>.pt (or <module>/best.pt); "
+                        "default: the checkpoints committed with the code")
     add_out_argument(p, default=default("out"), help="output folder")
     add_garments_argument(p)
     add_resolution_argument(p)
@@ -161,6 +170,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-threshold", action="store_true",
                    help=f"P_high at the paper's fixed {PAPER_HIGH_THRESHOLD} instead of each "
                         "retrieval checkpoint's calibrated threshold")
+    p.add_argument("--workers", type=int_range(1, MAX_WORKERS), default=default("workers"),
+                   help="piles run at once, one process each (default %(default)s; the "
+                        "results do not depend on it)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     return p
 
@@ -180,18 +192,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,
-            arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold)
+            arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold, workers=a.workers)
         # The output folder first (a file, unwritable, someone else's files: one line),
         # then the checkpoints, all before any simulation; the report is written into a
         # staging folder that replaces --out only once it is complete.
         stage = prepare_output(pathlib.Path(config.out), marker="results.json")
         with stage:
-            factory = checkpoint_factory(config)
+            found = find_checkpoints(config.checkpoints, config.scenes, config.policies,
+                                     config.stage)
+            # Finished piles survive an interruption here; a rerun goes on from them.
+            journal = EpisodeJournal(journal_path(stage.target),
+                                     run_fingerprint(config, found.values()))
             log_to_stderr()
             progress = None if a.quiet else LOG.info
-            report = evaluate(config, factory, progress)
+            report = evaluate(config, None, progress, journal)
             staged = write_report(report, stage.path)
             stage.commit()
+            journal.remove()
         paths = {k: stage.target / p.relative_to(stage.path) for k, p in staged.items()}
     except (EvalError, PolicyError, ValueError, PileError, CliError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -5,6 +5,7 @@ small simulated evaluation (2 garments, 0.04 m edges, untrained tiny models) run
 registered policy, and the CLI runs twice from tiny checkpoints to check determinism.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -278,9 +279,18 @@ def test_pile_seeds_are_disjoint_from_training_and_each_other():
         EvalConfig(policies=("nope",))
 
 
-def test_missing_checkpoints_one_line(tmp_path, capsys):
-    with pytest.raises(EvalError, match="need --checkpoints"):
+def test_missing_checkpoints_one_line(tmp_path, capsys, monkeypatch):
+    # No directory: the bundled checkpoints, found there, and a miss there names them.
+    import affordance.evaluation.checkpoints as bundle
+
+    monkeypatch.setattr(bundle, "BUNDLED_CHECKPOINTS", tmp_path / "bundled")
+    with pytest.raises(EvalError, match=r"bundled checkpoints.*bundled/sofa/online/pick\.pt"):
         find_checkpoints(None, ("sofa",), ("full",))
+    (tmp_path / "bundled" / "sofa" / "offline").mkdir(parents=True)
+    (tmp_path / "bundled" / "sofa" / "offline" / "retrieval.pt").write_bytes(b"")
+    assert find_checkpoints(None, ("sofa",), ("where2act",)) == {
+        ("sofa", Stage.OFFLINE, ModuleKind.RETRIEVAL):
+            tmp_path / "bundled" / "sofa" / "offline" / "retrieval.pt"}
     with pytest.raises(EvalError, match=r"sofa/online/pick\.pt") as e:
         find_checkpoints(tmp_path, ("sofa",), ("full", "random"))
     assert "\n" not in str(e.value)
@@ -391,8 +401,9 @@ def _tiny_models(seed=0):
 
 
 def _small(policies, **kw):
-    return EvalConfig(scenes=("sofa",), policies=tuple(policies), episodes=1, seed=0,
-                      garments=2, resolution=0.04, categories=SMALL, num_points=1024, **kw)
+    kw = {"episodes": 1, **kw}
+    return EvalConfig(scenes=("sofa",), policies=tuple(policies), seed=0, garments=2,
+                      resolution=0.04, categories=SMALL, num_points=1024, **kw)
 
 
 def test_every_policy_runs_an_episode(ti_cpu, tmp_path):
@@ -448,6 +459,34 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
     assert a["seeds"]["pile_seeds"] == {"sofa": [EVAL_SEED_BASE + 3000]}
     assert a["seeds"]["skipped"] == {"sofa": []}
     assert set(a["results"]["sofa"]) == {"no-pick", "where2act"}
+
+
+def test_workers_and_resume_give_the_same_report(ti_cpu, tmp_path, monkeypatch):
+    # Two worker processes, and a rerun after an interruption, find what one process
+    # finds in one go; the rerun runs only the piles its journal lacks.
+    import affordance.evaluation.run as eval_run
+    from affordance.evaluation.journal import EpisodeJournal, run_fingerprint
+
+    models = _tiny_models(seed=2)
+    save_checkpoint(tmp_path / "ck" / "sofa" / "offline" / "retrieval" / "best.pt",
+                    models[ModuleKind.RETRIEVAL], models[ModuleKind.RETRIEVAL].config,
+                    step=0, epoch=0)
+    cfg = _small(["where2act", "random"], step_budget=1, checkpoints=str(tmp_path / "ck"),
+                 episodes=2)
+    journal = EpisodeJournal(tmp_path / "journal", run_fingerprint(cfg))
+    one = evaluate(cfg, journal=journal).to_dict()["results"]
+    two = evaluate(dataclasses.replace(cfg, workers=2)).to_dict()["results"]
+    assert two == one
+    (journal.path / "sofa-0001.pkl").unlink()  # as if interrupted during the second pile
+    ran = []
+    real_run = eval_run._SceneRunner.run
+    monkeypatch.setattr(eval_run._SceneRunner, "run",
+                        lambda self, index: ran.append(index) or real_run(self, index))
+    assert evaluate(cfg, journal=journal).to_dict()["results"] == one
+    assert ran == [1]
+    # Other settings: the journal is not theirs, and every pile runs again.
+    other = EpisodeJournal(journal.path, run_fingerprint(dataclasses.replace(cfg, seed=1)))
+    assert other.open() == {} and not list(journal.path.glob("*.pkl"))
 
 
 def test_unbuildable_pile_is_replaced_by_the_next_seed(ti_cpu, tmp_path, monkeypatch):

@@ -12,7 +12,12 @@ from ..modules import PAPER_HIGH_THRESHOLD, AffordanceModel, ModuleKind
 from ..policy import Policy, Stage, make_policy, policy_spec, required_modules
 from .config import EvalConfig, EvalError
 
-__all__ = ["PolicyFactory", "checkpoint_candidates", "find_checkpoints", "checkpoint_factory"]
+__all__ = ["BUNDLED_CHECKPOINTS", "PolicyFactory", "checkpoint_candidates", "find_checkpoints",
+           "checkpoint_factory"]
+
+# The trained modules committed with the code (README "Results" says how they were made):
+# an evaluation without --checkpoints uses them, so nobody has to train to evaluate.
+BUNDLED_CHECKPOINTS = pathlib.Path(__file__).resolve().parents[2] / "checkpoints"
 
 
 def checkpoint_candidates(root: os.PathLike | str, scene: str, stage: Stage,
@@ -26,16 +31,16 @@ def find_checkpoints(root: os.PathLike | str | None, scenes: Sequence[str],
                      policies: Sequence[str], stage_override: Stage | None = None,
                      ) -> dict[tuple[str, Stage, ModuleKind], pathlib.Path]:
     """The checkpoint file of every (scene, stage, module) the policies need; one
-    :class:`EvalError` line naming everything missing. ``stage_override``: every learned
-    policy uses that stage's modules."""
+    :class:`EvalError` line naming everything missing. ``root`` None: the bundled
+    checkpoints. ``stage_override``: every learned policy uses that stage's modules."""
     need = required_modules(policies, stage_override)
     if not need:
         return {}
     users = {stage: sorted(p for p in policies if policy_spec(p).modules and
                            (stage_override or policy_spec(p).stage) is stage) for stage in need}
-    if root is None:
-        names = sorted({p for ps in users.values() for p in ps})
-        raise EvalError(f"learned policies ({', '.join(names)}) need --checkpoints DIR")
+    bundled = root is None
+    if bundled:
+        root = BUNDLED_CHECKPOINTS
     found, missing = {}, []
     for scene in scenes:
         for stage, kinds in need.items():
@@ -48,7 +53,9 @@ def find_checkpoints(root: os.PathLike | str | None, scenes: Sequence[str],
                     found[(scene, stage, kind)] = hit
     if missing:
         names = sorted({p for ps in users.values() for p in ps})
-        raise EvalError(f"missing checkpoints for {', '.join(names)}: {'; '.join(missing)}")
+        hint = " (the bundled checkpoints; pass --checkpoints DIR for others)" if bundled else ""
+        raise EvalError(f"missing checkpoints for {', '.join(names)}{hint}: "
+                        f"{'; '.join(missing)}")
     return found
 
 

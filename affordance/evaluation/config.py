@@ -23,6 +23,7 @@ __all__ = ["EVAL_SEED_BASE", "SEEDS_PER_RUN", "MAX_ROUNDS", "EvalError", "EvalSp
 EVAL_SEED_BASE = 10**6
 SEEDS_PER_RUN = 1000
 MAX_ROUNDS = 3  # the most adaptation rounds any registered policy runs per retrieval
+MAX_WORKERS = 256
 
 
 class EvalError(RuntimeError):
@@ -58,7 +59,8 @@ class EvalConfig:
         scenes: scene names (``all`` expands to every registered scene).
         policies: registry names (see :func:`affordance.policy.policy_names`).
         episodes: piles per scene; seed: the run's seed (pile seeds, random streams).
-        checkpoints: directory of the learned modules (see the module docstring).
+        checkpoints: directory of the learned modules (see the module docstring; None:
+            the bundled ``checkpoints/`` of the checkout).
         garments, resolution: pile size and garment edge length m (None: scene defaults).
         resolution_scale: each category's default edge length times this (None: the
             scene's); not with ``resolution``.
@@ -69,6 +71,8 @@ class EvalConfig:
             pile, so a policy that follows its rule is never cut short).
         num_points: observation size N.
         figures: write figures under ``out/figures``.
+        workers: piles run at once, each in its own process (1: in this one); the
+            results do not depend on it.
     """
 
     scenes: tuple[str, ...] = ("washer",)
@@ -89,6 +93,7 @@ class EvalConfig:
     arch: str = DEFAULT_ARCH
     stage: Stage | None = None  # every learned policy on this stage's modules
     paper_threshold: bool = False  # P_high at the paper's 0.9, not the calibrated threshold
+    workers: int = 1
 
     def __post_init__(self) -> None:
         from scenes.config import scene_names
@@ -117,6 +122,8 @@ class EvalConfig:
                                         resolution_scale=self.resolution_scale)
         if problem:
             raise EvalError(problem)
+        if not 1 <= self.workers <= MAX_WORKERS:
+            raise EvalError(f"workers must be in [1, {MAX_WORKERS}], got {self.workers}")
         if self.step_budget is not None and self.step_budget < 1:
             raise EvalError(f"step budget must be >= 1, got {self.step_budget}")
         if self.num_points < MIN_OBSERVATION_POINTS:

@@ -2,22 +2,26 @@
 
 from __future__ import annotations
 
+import dataclasses
+import multiprocessing
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from taichi_garment.progress import COMPILE_NOTE, kernels_cached
 
-from ..policy import AffordancePolicy, EnvAware
+from ..policy import AffordancePolicy, EnvAware, Policy
 from ..progress import Progress
 from .checkpoints import PolicyFactory, checkpoint_factory
 from .config import MAX_ROUNDS, SEEDS_PER_RUN, EvalConfig, EvalError, eval_pile_seed
 from .episodes import Capture, policy_rng, run_episode
+from .journal import EpisodeJournal, PileEpisodes
 from .report import EvalReport
 from .stats import summarise
 from .stats import timing as decision_timing
 
-__all__ = ["evaluate"]
+__all__ = ["PileTask", "evaluate", "figure_policy"]
 
 
 def _make_env(config: EvalConfig, scene: str):
@@ -36,63 +40,215 @@ def _make_env(config: EvalConfig, scene: str):
 
 
 
+@dataclasses.dataclass(frozen=True)
+class PileTask:
+    """One evaluation pile for a worker: build it, run every policy on it."""
+
+    config: EvalConfig
+    scene: str
+    index: int
+
+
+class _SceneRunner:
+    """One scene's environment and policies in one process (the parent or a worker)."""
+
+    def __init__(self, config: EvalConfig, scene: str, factory: PolicyFactory) -> None:
+        self.config, self.scene = config, scene
+        self.env = _make_env(config, scene)  # starts Taichi
+        self.policies = {name: factory(scene, name, policy_rng(config.seed, scene, 0))
+                         for name in config.policies}
+        for p in self.policies.values():
+            if isinstance(p, EnvAware):
+                p.bind(self.env)
+        self.figure_policy = figure_policy(self.policies) if config.figures else None
+
+    def run(self, index: int) -> PileEpisodes:
+        from scenes.pile import PileError
+
+        seed = eval_pile_seed(self.config.seed, index, self.config.split)
+        pile = PileEpisodes(self.scene, index, seed)
+        try:
+            self.env.reset(seed=seed)
+        except PileError as e:
+            pile.skipped = str(e)
+            return pile
+        snap = self.env.snapshot()
+        for name, policy in self.policies.items():
+            self.env.restore(snap)  # the first policy too: all start from the restored state
+            # Seeded by the pile's place in the seed block, not by the order piles finish.
+            policy.reset(policy_rng(self.config.seed, self.scene, index))
+            capture = Capture(policy) if name == self.figure_policy else None
+            pile.episodes[name], pile.times[name] = run_episode(self.env, policy, capture)
+            if capture is not None:
+                pile.capture = (capture.before, capture.after)
+        return pile
+
+
+def figure_policy(policies: Mapping[str, Policy]) -> str | None:
+    """The policy whose affordances the heat maps show: the first learned one with all
+    three modules (the before/after-adaptation figure needs pick and place), else the
+    first learned one."""
+    learned = [n for n, p in policies.items() if isinstance(p, AffordancePolicy)]
+    full = [n for n in learned if policies[n].pick is not None and
+            policies[n].place is not None]
+    return (full or learned or [None])[0]
+
+
+_RUNNERS: dict[str, _SceneRunner] = {}  # a pool worker's runner per scene
+
+
+def _init_worker(arch: str, threads: int) -> None:
+    import signal
+
+    import torch
+
+    import taichi_garment as tg
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C (stops the pool)
+    torch.set_num_threads(threads)  # the worker's share of the cores, for both runtimes
+    tg.ensure_init(arch, num_threads=threads)
+
+
+def _run_pile_in_worker(task: PileTask) -> PileEpisodes:
+    if task.scene not in _RUNNERS:
+        _RUNNERS[task.scene] = _SceneRunner(task.config, task.scene,
+                                            checkpoint_factory(task.config))
+    return _RUNNERS[task.scene].run(task.index)
+
+
 def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
-             progress: Callable[[str], None] | None = None) -> EvalReport:
+             progress: Callable[[str], None] | None = None,
+             journal: EpisodeJournal | None = None) -> EvalReport:
     """Run every policy on the same ``config.episodes`` piles of every scene.
 
     ``factory(scene, name, rng)`` builds a policy (default: from ``config.checkpoints``;
-    tests pass untrained models this way). Checkpoints are checked before any simulation.
+    tests pass untrained models this way, and then every pile runs in this process).
+    Checkpoints are checked before any simulation. With ``config.workers`` > 1 the piles
+    run in that many spawned processes; the results are the same as in one (each pile is
+    seeded by its place in the seed block alone). ``journal``: where finished piles are
+    kept, and found again after an interruption.
     """
+    in_process = factory is not None or config.workers == 1
     factory = factory or checkpoint_factory(config)
     start = time.perf_counter()
+    done = journal.open() if journal is not None else {}
+    tracker = Progress(len(config.scenes) * config.episodes)
     results: dict[str, dict[str, dict[str, Any]]] = {}
     timing: dict[str, dict[str, dict[str, Any]]] = {}
     heatmaps: dict[str, tuple[AffordancePolicy, Any, Any]] = {}
     skipped: dict[str, list[dict[str, Any]]] = {}
-    seeds = config.pile_seeds()
-    # One unit per (scene, episode, policy): the report line of each carries total and ETA.
-    tracker = Progress(len(config.scenes) * config.episodes * len(config.policies))
-    for scene in config.scenes:
-        env = _make_env(config, scene)  # starts Taichi
-        if progress is not None and not kernels_cached():
-            progress(COMPILE_NOTE)
-        policies = {name: factory(scene, name, policy_rng(config.seed, scene, 0))
-                    for name in config.policies}
-        for p in policies.values():
-            if isinstance(p, EnvAware):
-                p.bind(env)
-        # Heat maps come from the first learned policy with all three modules (else the
-        # first learned one): the before/after-adaptation figure needs pick and place.
-        learned = [n for n, p in policies.items() if isinstance(p, AffordancePolicy)]
-        full = [n for n in learned if policies[n].pick is not None and
-                policies[n].place is not None]
-        figure_policy = (full or learned or [None])[0] if config.figures else None
-        episodes: dict[str, list] = {name: [] for name in policies}
-        times: dict[str, list[float]] = {name: [] for name in policies}
-        skipped[scene] = []
-        for i, pile_seed in enumerate(_built_piles(config, env, skipped[scene], progress)):
-            snap = env.snapshot()
-            for name, policy in policies.items():
-                env.restore(snap)  # the first policy too: all start from the restored state
-                policy.reset(policy_rng(config.seed, scene, i))
-                capture = Capture(policy) if i == 0 and name == figure_policy else None
-                record, t = run_episode(env, policy, capture)
-                record = {"episode": i, "pile_seed": pile_seed, **record}
-                episodes[name].append(record)
-                times[name].extend(t)
-                if capture is not None:
-                    heatmaps[scene] = (policy, capture.before, capture.after)
-                if progress:
-                    progress(tracker.step(
-                             f"{scene} episode {i + 1}/{len(seeds)} (pile {pile_seed}) {name}: "
-                             f"{record['retrieved']} retrieved, {record['end']}"))
-                else:
-                    tracker.step()
-        results[scene] = {name: {**summarise(eps), **_threshold(policies[name]),
-                                 "episodes": eps}
-                          for name, eps in episodes.items()}
-        timing[scene] = {name: decision_timing(t) for name, t in times.items()}
+    pool = None
+    try:
+        for scene in config.scenes:
+            if in_process:
+                runner = None
+
+                def run(index: int, scene=scene) -> PileEpisodes:
+                    nonlocal runner
+                    if runner is None:
+                        runner = _SceneRunner(config, scene, factory)
+                        if progress is not None and not kernels_cached():
+                            progress(COMPILE_NOTE)
+                    return runner.run(index)
+
+                piles = _scene_piles(config, scene, done, journal, tracker, progress,
+                                     run=run)
+            else:
+                if pool is None:
+                    pool = _start_pool(config)
+                piles = _scene_piles(config, scene, done, journal, tracker, progress,
+                                     pool=pool)
+            built = [p for p in piles if p.skipped is None]
+            skipped[scene] = [{"pile_seed": p.pile_seed, "reason": p.skipped}
+                              for p in piles if p.skipped is not None]
+            policies = {name: factory(scene, name, policy_rng(config.seed, scene, 0))
+                        for name in config.policies}
+            episodes = {name: [{"episode": i, "pile_seed": p.pile_seed, **p.episodes[name]}
+                               for i, p in enumerate(built)] for name in config.policies}
+            times = {name: [t for p in built for t in p.times[name]]
+                     for name in config.policies}
+            results[scene] = {name: {**summarise(eps), **_threshold(policies[name]),
+                                     "episodes": eps}
+                              for name, eps in episodes.items()}
+            timing[scene] = {name: decision_timing(t) for name, t in times.items()}
+            name = figure_policy(policies) if config.figures else None
+            if name is not None and built[0].capture is not None:
+                heatmaps[scene] = (policies[name], *built[0].capture)
+        if pool is not None:
+            pool.close()
+    finally:
+        if pool is not None:  # an error or Ctrl-C: stop the piles still running
+            pool.terminate()
+            pool.join()
     return EvalReport(config, results, timing, heatmaps, time.perf_counter() - start, skipped)
+
+
+def _start_pool(config: EvalConfig):
+    cores = os.cpu_count() or 1
+    threads = max(1, cores // config.workers)
+    # spawn: a forked child would inherit the parent's Taichi runtime and torch threads.
+    return multiprocessing.get_context("spawn").Pool(
+        config.workers, initializer=_init_worker, initargs=(config.arch, threads))
+
+
+def _scene_piles(config: EvalConfig, scene: str, done: Mapping[tuple[str, int], PileEpisodes],
+                 journal: EpisodeJournal | None, tracker: Progress,
+                 progress: Callable[[str], None] | None, *,
+                 run: Callable[[int], PileEpisodes] | None = None,
+                 pool=None) -> list[PileEpisodes]:
+    """The scene's piles, in seed-block order, up to its ``config.episodes``-th built one.
+
+    Seeds are tried in block order; one whose pile cannot be built is recorded and the
+    next seed takes its place, the same for every policy (the comparison stays paired).
+    Piles in ``done`` are not run again. In a pool, at most ``config.workers`` piles run
+    at once and no seed is started that the run could not need."""
+    piles: dict[int, PileEpisodes] = {}
+    running: list = []  # multiprocessing AsyncResults
+    next_index = 0
+
+    def built_below() -> int:
+        return sum(1 for i, p in piles.items() if i < next_index and p.skipped is None)
+
+    def finished(pile: PileEpisodes, fresh: bool) -> None:
+        piles[pile.index] = pile
+        if fresh and journal is not None:
+            journal.add(pile)
+        if pile.skipped is not None:
+            if progress and fresh:
+                progress(f"pile {pile.pile_seed} skipped: {pile.skipped}")
+            return
+        message = "; ".join(f"{name}: {e['retrieved']} retrieved, {e['end']}"
+                            for name, e in pile.episodes.items())
+        line = tracker.step(f"{scene} pile {pile.pile_seed}{'' if fresh else ' (journal)'}: "
+                            f"{message}")
+        if progress:
+            progress(line)
+
+    while True:
+        while next_index < SEEDS_PER_RUN and built_below() + len(running) < config.episodes:
+            index = next_index
+            next_index += 1
+            if (scene, index) in done:
+                finished(done[(scene, index)], fresh=False)
+            elif pool is None:
+                finished(run(index), fresh=True)
+            else:
+                running.append(pool.apply_async(_run_pile_in_worker,
+                                                (PileTask(config, scene, index),)))
+        if not running:
+            break
+        ready = [r for r in running if r.ready()]
+        if not ready:
+            time.sleep(0.2)  # a pile takes minutes; polling costs nothing
+        for result in ready:
+            running.remove(result)
+            finished(result.get(), fresh=True)  # a worker's exception is raised here
+    built = sorted((p for p in piles.values() if p.skipped is None), key=lambda p: p.index)
+    if len(built) < config.episodes:
+        raise EvalError(f"only {len(built)} of {config.episodes} piles could be built from "
+                        f"the {SEEDS_PER_RUN} seeds of run seed {config.seed}")
+    last = built[config.episodes - 1].index
+    return [piles[i] for i in sorted(piles) if i <= last]
 
 
 def _threshold(policy) -> dict[str, Any]:
@@ -101,31 +257,3 @@ def _threshold(policy) -> dict[str, Any]:
         return {}
     return {"p_high_threshold": round(policy.p_high_threshold, 6),
             "p_high_threshold_source": policy.threshold_source}
-
-
-def _built_piles(config: EvalConfig, env, skipped: list[dict[str, Any]],
-                 progress: Callable[[str], None] | None):
-    """Reset ``env`` to ``config.episodes`` piles in turn, yielding each pile seed.
-
-    Seeds come in order from the run's block; one whose pile cannot be built (PileError:
-    no acceptable pile in the generator's attempts) is recorded in ``skipped`` and the next
-    seed of the block takes its place, the same for every policy (the comparison stays
-    paired)."""
-    from scenes.pile import PileError
-
-    built, k = 0, 0
-    while built < config.episodes:
-        if k >= SEEDS_PER_RUN:
-            raise EvalError(f"only {built} of {config.episodes} piles could be built from "
-                            f"the {SEEDS_PER_RUN} seeds of run seed {config.seed}")
-        seed = eval_pile_seed(config.seed, k, config.split)
-        k += 1
-        try:
-            env.reset(seed=seed)
-        except PileError as e:
-            skipped.append({"pile_seed": seed, "reason": str(e)})
-            if progress:
-                progress(f"pile {seed} skipped: {e}")
-            continue
-        built += 1
-        yield seed
