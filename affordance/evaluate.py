@@ -19,9 +19,9 @@ policy's random stream on pile ``10**6 + S*1000 + i`` is seeded by ``(S, scene, 
 so neither the order of ``--policy`` names nor ``--workers`` changes anything.
 
 Long runs. ``--workers W`` runs W piles at once, one process each. Every finished pile is
-kept in ``.<out>.partial/`` beside ``--out`` (:mod:`affordance.evaluation.journal`); an
-interrupted run, rerun with the same settings and checkpoints, goes on from there, and the
-folder is deleted once the report is in place.
+kept in ``.<out>.piles/`` beside ``--out`` (:mod:`affordance.evaluation.journal`): an
+interrupted run, rerun with the same settings and checkpoints, goes on from there, and a
+rerun with more ``--episodes`` runs only the new piles (delete the folder to free it).
 
 Splits. Garment shapes are generated from the pile seed, so held-out pile seeds are new
 piles *and* new garment shapes of the seen categories: the default split is already "novel
@@ -208,7 +208,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             report = evaluate(config, None, progress, journal)
             staged = write_report(report, stage.path)
             stage.commit()
-            journal.remove()
         paths = {k: stage.target / p.relative_to(stage.path) for k, p in staged.items()}
     except (EvalError, PolicyError, ValueError, PileError, CliError) as e:
         print(f"error: {e}", file=sys.stderr)

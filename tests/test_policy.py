@@ -484,7 +484,8 @@ def test_workers_and_resume_give_the_same_report(ti_cpu, tmp_path, monkeypatch):
                         lambda self, index: ran.append(index) or real_run(self, index))
     assert evaluate(cfg, journal=journal).to_dict()["results"] == one
     assert ran == [1]
-    # Other settings: the journal is not theirs, and every pile runs again.
+    # More episodes, or more workers, reuse the piles; other settings do not.
+    assert run_fingerprint(dataclasses.replace(cfg, episodes=5, workers=2)) == journal.fingerprint
     other = EpisodeJournal(journal.path, run_fingerprint(dataclasses.replace(cfg, seed=1)))
     assert other.open() == {} and not list(journal.path.glob("*.pkl"))
 

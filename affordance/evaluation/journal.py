@@ -1,13 +1,14 @@
-"""The finished piles of an evaluation that has not written its report yet.
+"""The finished piles of an evaluation, kept so that no pile is run twice.
 
 An evaluation of 60 piles x 10 policies per scene runs for hours on a CPU; an interruption
 must not cost the piles already done. Each finished pile (every policy's episode on it, or
 why it could not be built) is written here as one file, atomically, the moment it
-finishes; a rerun of the same evaluation reads them and runs only the rest. The journal
-belongs to one evaluation: its fingerprint (the settings that decide the results and the
-bytes of the checkpoints) is checked on opening, and a journal of other settings is
-started afresh. :func:`affordance.evaluate.main` keeps it beside ``--out`` as
-``.<name>.partial/`` and deletes it once the report is in place.
+finishes; a rerun of the same evaluation reads them and runs only the rest, and a rerun
+with more ``--episodes`` only the new piles (a pile's result does not depend on how many
+follow it). The journal belongs to one evaluation: its fingerprint (the settings that
+decide the results, the number of episodes aside, and the bytes of the checkpoints) is
+checked on opening, and a journal of other settings is started afresh.
+:func:`affordance.evaluate.main` keeps it beside ``--out`` as ``.<name>.piles/``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ __all__ = ["PileEpisodes", "EpisodeJournal", "journal_path", "run_fingerprint"]
 _META = "journal.json"
 _VERSION = 1
 # Settings that change how a run goes, not what it finds: a rerun may differ in them.
-_NOT_FINGERPRINTED = ("out", "workers")
+_NOT_FINGERPRINTED = ("out", "workers", "episodes")
 
 
 @dataclasses.dataclass
@@ -61,7 +62,7 @@ class PileEpisodes:
 def journal_path(out: os.PathLike | str) -> pathlib.Path:
     """Where the evaluation writing into ``out`` keeps its finished piles."""
     out = pathlib.Path(out)
-    return out.with_name(f".{out.name}.partial")
+    return out.with_name(f".{out.name}.piles")
 
 
 def run_fingerprint(config: EvalConfig, checkpoints: Iterable[os.PathLike | str] = ()) -> str:
