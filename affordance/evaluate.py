@@ -198,11 +198,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # staging folder that replaces --out only once it is complete.
         stage = prepare_output(pathlib.Path(config.out), marker="results.json")
         with stage:
-            found = find_checkpoints(config.checkpoints, config.scenes, config.policies,
-                                     config.stage)
+            find_checkpoints(config.checkpoints, config.scenes, config.policies, config.stage)
             # Finished piles survive an interruption here; a rerun goes on from them.
-            journal = EpisodeJournal(journal_path(stage.target),
-                                     run_fingerprint(config, found.values()))
+            journal = EpisodeJournal(journal_path(stage.target), run_fingerprint(config))
             log_to_stderr()
             progress = None if a.quiet else LOG.info
             report = evaluate(config, None, progress, journal)

@@ -462,14 +462,15 @@ def test_cli_from_checkpoints_is_deterministic(ti_cpu, tmp_path):
 
 
 def test_workers_and_resume_give_the_same_report(ti_cpu, tmp_path, monkeypatch):
-    # Two worker processes, and a rerun after an interruption, find what one process
-    # finds in one go; the rerun runs only the piles its journal lacks.
+    # Two worker processes, and reruns from the journal (after an interruption, with
+    # another policy), find what one process finds in one go; a rerun runs only what the
+    # journal lacks, and a retrained module's episodes run again.
     import affordance.evaluation.run as eval_run
     from affordance.evaluation.journal import EpisodeJournal, run_fingerprint
 
     models = _tiny_models(seed=2)
-    save_checkpoint(tmp_path / "ck" / "sofa" / "offline" / "retrieval" / "best.pt",
-                    models[ModuleKind.RETRIEVAL], models[ModuleKind.RETRIEVAL].config,
+    ck = tmp_path / "ck" / "sofa" / "offline" / "retrieval" / "best.pt"
+    save_checkpoint(ck, models[ModuleKind.RETRIEVAL], models[ModuleKind.RETRIEVAL].config,
                     step=0, epoch=0)
     cfg = _small(["where2act", "random"], step_budget=1, checkpoints=str(tmp_path / "ck"),
                  episodes=2)
@@ -480,11 +481,23 @@ def test_workers_and_resume_give_the_same_report(ti_cpu, tmp_path, monkeypatch):
     (journal.path / "sofa-0001.pkl").unlink()  # as if interrupted during the second pile
     ran = []
     real_run = eval_run._SceneRunner.run
-    monkeypatch.setattr(eval_run._SceneRunner, "run",
-                        lambda self, index: ran.append(index) or real_run(self, index))
+    monkeypatch.setattr(eval_run._SceneRunner, "run", lambda self, index, policies: (
+        ran.append((index, sorted(policies))) or real_run(self, index, policies)))
     assert evaluate(cfg, journal=journal).to_dict()["results"] == one
-    assert ran == [1]
-    # More episodes, or more workers, reuse the piles; other settings do not.
+    assert ran == [(1, ["random", "where2act"])]
+    # A new policy runs alone on the journal's piles; the others' episodes are kept.
+    ran.clear()
+    more = evaluate(dataclasses.replace(cfg, policies=("random", "heuristic", "where2act")),
+                    journal=journal).to_dict()["results"]
+    assert ran == [(0, ["heuristic"]), (1, ["heuristic"])]
+    assert {k: more["sofa"][k] for k in one["sofa"]} == one["sofa"]
+    # A retrained module: its policy runs again, the random baseline does not.
+    ran.clear()
+    save_checkpoint(ck, _tiny_models(seed=3)[ModuleKind.RETRIEVAL],
+                    models[ModuleKind.RETRIEVAL].config, step=0, epoch=0)
+    evaluate(cfg, journal=journal)
+    assert ran == [(0, ["where2act"]), (1, ["where2act"])]
+    # More episodes or workers reuse the piles; other pile settings do not.
     assert run_fingerprint(dataclasses.replace(cfg, episodes=5, workers=2)) == journal.fingerprint
     other = EpisodeJournal(journal.path, run_fingerprint(dataclasses.replace(cfg, seed=1)))
     assert other.open() == {} and not list(journal.path.glob("*.pkl"))

@@ -1,14 +1,17 @@
-"""The finished piles of an evaluation, kept so that no pile is run twice.
+"""The finished episodes of an evaluation, kept so that none is run twice.
 
 An evaluation of 60 piles x 10 policies per scene runs for hours on a CPU; an interruption
 must not cost the piles already done. Each finished pile (every policy's episode on it, or
 why it could not be built) is written here as one file, atomically, the moment it
-finishes; a rerun of the same evaluation reads them and runs only the rest, and a rerun
-with more ``--episodes`` only the new piles (a pile's result does not depend on how many
-follow it). The journal belongs to one evaluation: its fingerprint (the settings that
-decide the results, the number of episodes aside, and the bytes of the checkpoints) is
-checked on opening, and a journal of other settings is started afresh.
-:func:`affordance.evaluate.main` keeps it beside ``--out`` as ``.<name>.piles/``.
+finishes. A rerun reads them and runs only what is missing: the rest of the piles after an
+interruption, the new piles of a rerun with more ``--episodes`` (a pile's result does not
+depend on how many follow it), and only the new policies' episodes of a rerun with more
+``--policy`` names (the others' episodes on those piles are kept). The journal belongs
+to the settings that decide a pile (:func:`run_fingerprint`; a journal of other settings
+is started afresh), and each episode to its policy's own fingerprint
+(:func:`policy_fingerprints`: its name, the stage and threshold rule, and the bytes of
+its checkpoints), so an episode of a retrained module is run again.
+:func:`affordance.evaluate.main` keeps the journal beside ``--out`` as ``.<name>.piles/``.
 """
 
 from __future__ import annotations
@@ -20,19 +23,22 @@ import os
 import pathlib
 import pickle
 import shutil
-from collections.abc import Iterable
+from collections.abc import Mapping
 from typing import Any
 
 from taichi_garment.atomic import atomic_write, atomic_write_text
 
 from .config import EvalConfig
 
-__all__ = ["PileEpisodes", "EpisodeJournal", "journal_path", "run_fingerprint"]
+__all__ = ["PileEpisodes", "EpisodeJournal", "journal_path", "run_fingerprint",
+           "policy_fingerprints"]
 
 _META = "journal.json"
 _VERSION = 1
-# Settings that change how a run goes, not what it finds: a rerun may differ in them.
-_NOT_FINGERPRINTED = ("out", "workers", "episodes")
+# Settings that do not change what a pile's episodes are (the policies' own settings are in
+# their fingerprints): a rerun may differ in them.
+_NOT_FINGERPRINTED = ("out", "workers", "episodes", "policies", "checkpoints", "stage",
+                      "paper_threshold", "figures")
 
 
 @dataclasses.dataclass
@@ -46,8 +52,10 @@ class PileEpisodes:
         skipped: why no acceptable pile came from this seed (None: it was built).
         episodes: policy name -> episode record (see :func:`.episodes.run_episode`).
         times: policy name -> decision times, s.
+        policies: policy name -> the fingerprint of the policy that ran the episode.
         capture: the figure policy's observations (before, after its first adaptation),
             or None.
+        capture_policy: the policy fingerprint ``capture`` belongs to.
     """
 
     scene: str
@@ -56,7 +64,29 @@ class PileEpisodes:
     skipped: str | None = None
     episodes: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     times: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    policies: dict[str, str] = dataclasses.field(default_factory=dict)
     capture: tuple[Any, Any] | None = None
+    capture_policy: str | None = None
+
+    def keep(self, fingerprints: Mapping[str, str]) -> PileEpisodes:
+        """This pile with only the episodes of policies whose fingerprint is still
+        ``fingerprints[name]``."""
+        names = [n for n, f in self.policies.items() if fingerprints.get(n) == f]
+        capture = self.capture if self.capture_policy in fingerprints.values() else None
+        return dataclasses.replace(
+            self, episodes={n: self.episodes[n] for n in names},
+            times={n: self.times[n] for n in names},
+            policies={n: self.policies[n] for n in names}, capture=capture,
+            capture_policy=self.capture_policy if capture is not None else None)
+
+    def merged(self, other: PileEpisodes) -> PileEpisodes:
+        """This pile with ``other``'s episodes (of the same pile) added."""
+        capture = other.capture if other.capture is not None else self.capture
+        return dataclasses.replace(
+            self, episodes={**self.episodes, **other.episodes},
+            times={**self.times, **other.times}, policies={**self.policies, **other.policies},
+            capture=capture, capture_policy=(other.capture_policy if other.capture is not None
+                                             else self.capture_policy))
 
 
 def journal_path(out: os.PathLike | str) -> pathlib.Path:
@@ -65,13 +95,32 @@ def journal_path(out: os.PathLike | str) -> pathlib.Path:
     return out.with_name(f".{out.name}.piles")
 
 
-def run_fingerprint(config: EvalConfig, checkpoints: Iterable[os.PathLike | str] = ()) -> str:
-    """A digest of what decides an evaluation's results: its settings and its modules."""
+def run_fingerprint(config: EvalConfig) -> str:
+    """A digest of the settings that decide an evaluation's piles."""
     settings = {k: v for k, v in config.to_dict().items() if k not in _NOT_FINGERPRINTED}
-    digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
-    for path in sorted(str(p) for p in checkpoints):
-        digest.update(pathlib.Path(path).read_bytes())
-    return digest.hexdigest()
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def policy_fingerprints(config: EvalConfig,
+                        checkpoints: Mapping[tuple[str, Any, Any], os.PathLike | str] | None,
+                        scene: str) -> dict[str, str]:
+    """Policy name -> a digest of what decides its episodes in ``scene`` beyond the piles:
+    the name, the stage and threshold rule of a learned policy, and its checkpoints'
+    bytes (``checkpoints``: as :func:`.checkpoints.find_checkpoints` returns them; None:
+    the policies come from elsewhere, e.g. a test's factory, and the name stands alone)."""
+    from ..policy import policy_spec
+
+    out = {}
+    for name in config.policies:
+        spec = policy_spec(name)
+        digest = hashlib.sha256(name.encode())
+        if spec.modules and checkpoints is not None:
+            stage = config.stage or spec.stage
+            digest.update(f"{stage.value} {config.paper_threshold}".encode())
+            for kind in sorted(spec.modules, key=lambda k: k.value):
+                digest.update(pathlib.Path(checkpoints[(scene, stage, kind)]).read_bytes())
+        out[name] = digest.hexdigest()
+    return out
 
 
 class EpisodeJournal:

@@ -13,10 +13,10 @@ from taichi_garment.progress import COMPILE_NOTE, kernels_cached
 
 from ..policy import AffordancePolicy, EnvAware, Policy
 from ..progress import Progress
-from .checkpoints import PolicyFactory, checkpoint_factory
+from .checkpoints import PolicyFactory, checkpoint_factory, find_checkpoints
 from .config import MAX_ROUNDS, SEEDS_PER_RUN, EvalConfig, EvalError, eval_pile_seed
 from .episodes import Capture, policy_rng, run_episode
-from .journal import EpisodeJournal, PileEpisodes
+from .journal import EpisodeJournal, PileEpisodes, policy_fingerprints
 from .report import EvalReport
 from .stats import summarise
 from .stats import timing as decision_timing
@@ -47,6 +47,7 @@ class PileTask:
     config: EvalConfig
     scene: str
     index: int
+    policies: dict[str, str]  # the policies to run, name -> fingerprint
 
 
 class _SceneRunner:
@@ -62,7 +63,8 @@ class _SceneRunner:
                 p.bind(self.env)
         self.figure_policy = figure_policy(self.policies) if config.figures else None
 
-    def run(self, index: int) -> PileEpisodes:
+    def run(self, index: int, policies: Mapping[str, str]) -> PileEpisodes:
+        """Build pile ``index`` and run ``policies`` (name -> fingerprint) on it."""
         from scenes.pile import PileError
 
         seed = eval_pile_seed(self.config.seed, index, self.config.split)
@@ -73,14 +75,16 @@ class _SceneRunner:
             pile.skipped = str(e)
             return pile
         snap = self.env.snapshot()
-        for name, policy in self.policies.items():
+        for name, key in policies.items():
+            policy = self.policies[name]
             self.env.restore(snap)  # the first policy too: all start from the restored state
             # Seeded by the pile's place in the seed block, not by the order piles finish.
             policy.reset(policy_rng(self.config.seed, self.scene, index))
             capture = Capture(policy) if name == self.figure_policy else None
             pile.episodes[name], pile.times[name] = run_episode(self.env, policy, capture)
+            pile.policies[name] = key
             if capture is not None:
-                pile.capture = (capture.before, capture.after)
+                pile.capture, pile.capture_policy = (capture.before, capture.after), key
         return pile
 
 
@@ -113,7 +117,7 @@ def _run_pile_in_worker(task: PileTask) -> PileEpisodes:
     if task.scene not in _RUNNERS:
         _RUNNERS[task.scene] = _SceneRunner(task.config, task.scene,
                                             checkpoint_factory(task.config))
-    return _RUNNERS[task.scene].run(task.index)
+    return _RUNNERS[task.scene].run(task.index, task.policies)
 
 
 def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
@@ -129,7 +133,11 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     kept, and found again after an interruption.
     """
     in_process = factory is not None or config.workers == 1
-    factory = factory or checkpoint_factory(config)
+    found = None
+    if factory is None:
+        found = find_checkpoints(config.checkpoints, config.scenes, config.policies,
+                                 config.stage)
+        factory = checkpoint_factory(config)
     start = time.perf_counter()
     done = journal.open() if journal is not None else {}
     tracker = Progress(len(config.scenes) * config.episodes)
@@ -143,21 +151,21 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
             if in_process:
                 runner = None
 
-                def run(index: int, scene=scene) -> PileEpisodes:
+                def run(index: int, policies: Mapping[str, str], scene=scene) -> PileEpisodes:
                     nonlocal runner
                     if runner is None:
                         runner = _SceneRunner(config, scene, factory)
                         if progress is not None and not kernels_cached():
                             progress(COMPILE_NOTE)
-                    return runner.run(index)
+                    return runner.run(index, policies)
 
-                piles = _scene_piles(config, scene, done, journal, tracker, progress,
-                                     run=run)
             else:
                 if pool is None:
                     pool = _start_pool(config)
-                piles = _scene_piles(config, scene, done, journal, tracker, progress,
-                                     pool=pool)
+                run = None
+            keys = policy_fingerprints(config, found, scene)
+            piles = _scene_piles(config, scene, keys, done, journal, tracker, progress,
+                                 run=run, pool=pool)
             built = [p for p in piles if p.skipped is None]
             skipped[scene] = [{"pile_seed": p.pile_seed, "reason": p.skipped}
                               for p in piles if p.skipped is not None]
@@ -191,17 +199,20 @@ def _start_pool(config: EvalConfig):
         config.workers, initializer=_init_worker, initargs=(config.arch, threads))
 
 
-def _scene_piles(config: EvalConfig, scene: str, done: Mapping[tuple[str, int], PileEpisodes],
+def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
+                 done: Mapping[tuple[str, int], PileEpisodes],
                  journal: EpisodeJournal | None, tracker: Progress,
                  progress: Callable[[str], None] | None, *,
-                 run: Callable[[int], PileEpisodes] | None = None,
+                 run: Callable[[int, Mapping[str, str]], PileEpisodes] | None = None,
                  pool=None) -> list[PileEpisodes]:
-    """The scene's piles, in seed-block order, up to its ``config.episodes``-th built one.
+    """The scene's piles, in seed-block order, up to its ``config.episodes``-th built one,
+    each with every policy of ``keys`` (name -> fingerprint) run on it.
 
     Seeds are tried in block order; one whose pile cannot be built is recorded and the
     next seed takes its place, the same for every policy (the comparison stays paired).
-    Piles in ``done`` are not run again. In a pool, at most ``config.workers`` piles run
-    at once and no seed is started that the run could not need."""
+    What ``done`` holds (the journal) is not run again: a pile in it runs only the
+    policies it lacks. In a pool, at most ``config.workers`` piles run at once and no seed
+    is started that the run could not need."""
     piles: dict[int, PileEpisodes] = {}
     running: list = []  # multiprocessing AsyncResults
     next_index = 0
@@ -210,9 +221,13 @@ def _scene_piles(config: EvalConfig, scene: str, done: Mapping[tuple[str, int], 
         return sum(1 for i, p in piles.items() if i < next_index and p.skipped is None)
 
     def finished(pile: PileEpisodes, fresh: bool) -> None:
+        if pile.index in earlier:
+            pile = earlier.pop(pile.index).merged(pile)
         piles[pile.index] = pile
         if fresh and journal is not None:
-            journal.add(pile)
+            # Whatever else the journal holds of this pile (other policies') stays there.
+            raw = done.get((scene, pile.index))
+            journal.add(pile if raw is None else raw.merged(pile))
         if pile.skipped is not None:
             if progress and fresh:
                 progress(f"pile {pile.pile_seed} skipped: {pile.skipped}")
@@ -224,17 +239,24 @@ def _scene_piles(config: EvalConfig, scene: str, done: Mapping[tuple[str, int], 
         if progress:
             progress(line)
 
+    earlier: dict[int, PileEpisodes] = {}  # journal piles some policies still have to run on
     while True:
         while next_index < SEEDS_PER_RUN and built_below() + len(running) < config.episodes:
             index = next_index
             next_index += 1
+            todo = dict(keys)
             if (scene, index) in done:
-                finished(done[(scene, index)], fresh=False)
-            elif pool is None:
-                finished(run(index), fresh=True)
+                pile = done[(scene, index)].keep(keys)
+                todo = {n: k for n, k in keys.items() if n not in pile.episodes}
+                if pile.skipped is not None or not todo:
+                    finished(pile, fresh=False)
+                    continue
+                earlier[index] = pile
+            if pool is None:
+                finished(run(index, todo), fresh=True)
             else:
                 running.append(pool.apply_async(_run_pile_in_worker,
-                                                (PileTask(config, scene, index),)))
+                                                (PileTask(config, scene, index, todo),)))
         if not running:
             break
         ready = [r for r in running if r.ready()]
