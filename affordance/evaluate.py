@@ -198,7 +198,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         # staging folder that replaces --out only once it is complete.
         stage = prepare_output(pathlib.Path(config.out), marker="results.json")
         with stage:
-            find_checkpoints(config.checkpoints, config.scenes, config.policies, config.stage)
             # Finished piles survive an interruption here; a rerun goes on from them.
             journal = EpisodeJournal(journal_path(stage.target), run_fingerprint(config))
             log_to_stderr()

@@ -233,7 +233,8 @@ class Control:
         ``radius + 2 max(r_p, r_q)`` of ``point``, p being the enabled particle nearest
         ``point`` and r the particles' contact radii. Layers in contact rest that contact
         distance apart, so the grasp reaches the same layers whatever the contact
-        thickness (as :func:`scenes.judge.support_relation` adds the contact radii).
+        thickness (as :func:`scenes.judge.support_relation` adds the contact radii; the
+        pair distance is the solver's, ``kernels._pair_distance``).
 
         The handle jumps to ``point``. Returns the attached particle indices.
         """

@@ -75,10 +75,15 @@ def _load_models(paths: Mapping[tuple[str, Stage, ModuleKind], pathlib.Path]
 PolicyFactory = Callable[[str, str, np.random.Generator], Policy]
 
 
-def checkpoint_factory(config: EvalConfig) -> PolicyFactory:
-    """Build policies from ``config.checkpoints`` (models loaded once, shared by policies)."""
-    models = _load_models(find_checkpoints(config.checkpoints, config.scenes, config.policies,
-                                           config.stage))
+def checkpoint_factory(config: EvalConfig,
+                       paths: Mapping[tuple[str, Stage, ModuleKind], pathlib.Path] | None = None
+                       ) -> PolicyFactory:
+    """Build policies from ``config.checkpoints`` (models loaded once, shared by policies);
+    ``paths``: what :func:`find_checkpoints` found for ``config``, if the caller has it."""
+    if paths is None:
+        paths = find_checkpoints(config.checkpoints, config.scenes, config.policies,
+                                 config.stage)
+    models = _load_models(paths)
 
     def factory(scene: str, name: str, rng: np.random.Generator) -> Policy:
         spec = policy_spec(name)

@@ -162,6 +162,3 @@ class EpisodeJournal:
     def add(self, pile: PileEpisodes) -> None:
         data = pickle.dumps(pile, protocol=pickle.HIGHEST_PROTOCOL)
         atomic_write(self.path / f"{pile.scene}-{pile.index:04d}.pkl", lambda f: f.write(data))
-
-    def remove(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)

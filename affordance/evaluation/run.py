@@ -137,7 +137,7 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     if factory is None:
         found = find_checkpoints(config.checkpoints, config.scenes, config.policies,
                                  config.stage)
-        factory = checkpoint_factory(config)
+        factory = checkpoint_factory(config, found)
     start = time.perf_counter()
     done = journal.open() if journal is not None else {}
     tracker = Progress(len(config.scenes) * config.episodes)
@@ -145,9 +145,10 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     timing: dict[str, dict[str, dict[str, Any]]] = {}
     heatmaps: dict[str, tuple[AffordancePolicy, Any, Any]] = {}
     skipped: dict[str, list[dict[str, Any]]] = {}
-    pool = None
+    pool = None if in_process else _LazyPool(config)
     try:
         for scene in config.scenes:
+            run = None
             if in_process:
                 runner = None
 
@@ -159,10 +160,6 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
                             progress(COMPILE_NOTE)
                     return runner.run(index, policies)
 
-            else:
-                if pool is None:
-                    pool = _start_pool(config)
-                run = None
             keys = policy_fingerprints(config, found, scene)
             piles = _scene_piles(config, scene, keys, done, journal, tracker, progress,
                                  run=run, pool=pool)
@@ -187,16 +184,36 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
     finally:
         if pool is not None:  # an error or Ctrl-C: stop the piles still running
             pool.terminate()
-            pool.join()
     return EvalReport(config, results, timing, heatmaps, time.perf_counter() - start, skipped)
 
 
-def _start_pool(config: EvalConfig):
-    cores = os.cpu_count() or 1
-    threads = max(1, cores // config.workers)
-    # spawn: a forked child would inherit the parent's Taichi runtime and torch threads.
-    return multiprocessing.get_context("spawn").Pool(
-        config.workers, initializer=_init_worker, initargs=(config.arch, threads))
+class _LazyPool:
+    """``config.workers`` spawned processes, started by the first pile that needs one: a
+    report made from the journal alone starts none."""
+
+    def __init__(self, config: EvalConfig) -> None:
+        self.config = config
+        self._pool = None
+
+    def submit(self, task: PileTask):
+        """The AsyncResult of ``task`` run in a worker."""
+        if self._pool is None:
+            threads = max(1, (os.cpu_count() or 1) // self.config.workers)
+            # spawn: a forked child would inherit the parent's Taichi runtime and torch
+            # threads.
+            self._pool = multiprocessing.get_context("spawn").Pool(
+                self.config.workers, initializer=_init_worker,
+                initargs=(self.config.arch, threads))
+        return self._pool.apply_async(_run_pile_in_worker, (task,))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+
+    def terminate(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
 
 
 def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
@@ -204,7 +221,7 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
                  journal: EpisodeJournal | None, tracker: Progress,
                  progress: Callable[[str], None] | None, *,
                  run: Callable[[int, Mapping[str, str]], PileEpisodes] | None = None,
-                 pool=None) -> list[PileEpisodes]:
+                 pool: _LazyPool | None = None) -> list[PileEpisodes]:
     """The scene's piles, in seed-block order, up to its ``config.episodes``-th built one,
     each with every policy of ``keys`` (name -> fingerprint) run on it.
 
@@ -255,8 +272,7 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
             if pool is None:
                 finished(run(index, todo), fresh=True)
             else:
-                running.append(pool.apply_async(_run_pile_in_worker,
-                                                (PileTask(config, scene, index, todo),)))
+                running.append(pool.submit(PileTask(config, scene, index, todo)))
         if not running:
             break
         ready = [r for r in running if r.ready()]
