@@ -4,18 +4,23 @@
     python benchmarks/retrieval.py --scenes washer --attempts 5 --json
     python benchmarks/retrieval.py --profile             # + share of time per kernel group
     python benchmarks/retrieval.py --resolution-scale 2 --schedules partitioned serial
+    python benchmarks/retrieval.py --scenes washer --contact-margins 0.006 0.003
 
 Per scene (scene defaults: garment count, resolution, solver): the pile of ``--seed`` is
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
 snapshot of it (restored before each). Printed per scene: particles, wall s and simulated s
 per attempt (min / median), their ratio (1.0 is real time), neighbour-list builds per frame,
-dropped contact candidates, edge-triangle crossings (diagnostics.model_crossings) in the
-settled pile and after each attempt, and with ``--profile`` the share of kernel time per
+dropped contact candidates, the fastest particle of each attempt (m/s, at frame ends: what
+a neighbour-list rebuild rule has to follow), edge-triangle crossings
+(diagnostics.model_crossings) in the settled pile and after each attempt, and with
+``--profile`` the share of kernel time per
 group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times)
 with the kernel time of one substep and of one neighbour-list build.
-With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) each scene runs the
-same pile and attempts under each, and reports each one's median wall time as a ratio to
-the first's (PARTITIONED and SERIAL give the same results, so the same outcomes).
+With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) or
+``--contact-margins`` (``SolverConfig.contact_margin``, m) each scene runs the same pile
+(built once, at the scene's solver settings) and attempts under each, and reports each
+one's median wall time as a ratio to the first's (PARTITIONED and SERIAL give the same
+results, so the same outcomes; another margin may not, see README "Benchmarks").
 Progress goes to stderr.
 """
 
@@ -50,14 +55,14 @@ def _kernel_ms() -> dict[str, float]:
     return dict(sorted(totals.items(), key=lambda kv: -kv[1]))
 
 
-def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
-              schedule: str = "auto", resolution_scale: float | None = None) -> dict:
+def build_scene(scene: str, seed: int, log, *, schedule: str = "auto",
+                resolution_scale: float | None = None):
+    """(env, observation, snapshot) of the settled pile of ``seed`` at the scene's
+    settings."""
     import dataclasses
 
     from scenes.config import get_scene
     from scenes.env import GarmentPileEnv
-    from scenes.pile import FRAME_DT
-    from taichi_garment.diagnostics import model_crossings
 
     t0 = time.perf_counter()
     config = get_scene(scene)
@@ -65,23 +70,55 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
     env = GarmentPileEnv(config, seed=seed, resolution_scale=resolution_scale)
     obs = env.reset()
     pile = env.pile
-    model, solver = pile.model, pile.solver
-    log(f"{scene}: pile of {pile.num_garments} garments, {model.num_particles} particles "
-        f"built in {time.perf_counter() - t0:.1f} s ({solver.schedule.value} schedule)")
+    log(f"{scene}: pile of {pile.num_garments} garments, {pile.model.num_particles} "
+        f"particles built in {time.perf_counter() - t0:.1f} s "
+        f"({pile.solver.schedule.value} schedule)")
+    return env, obs, env.snapshot()
+
+
+def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
+              schedule: str = "auto", resolution_scale: float | None = None,
+              contact_margin: float | None = None, built=None) -> dict:
+    """Retrievals from the pile of ``seed`` (``built``: what :func:`build_scene` gave for
+    it
+   , else built here), with the pile's solver remade with
+    ``contact_margin`` where given."""
+    import dataclasses
+
+    from scenes.pile import FRAME_DT
+    from taichi_garment import Solver
+    from taichi_garment.diagnostics import model_crossings
+
+    env, obs, snap = built or build_scene(scene, seed, log, schedule=schedule,
+                                          resolution_scale=resolution_scale)
+    pile = env.pile
+    model = pile.model
+    if contact_margin is not None:
+        pile.solver = Solver(model, dataclasses.replace(pile.solver.config,
+                                                        contact_margin=contact_margin))
+    solver = pile.solver
+    env.restore(snap)
     before = model_crossings(model, pile.positions(), pile.control.garment_enabled)
-    snap = env.snapshot()
     rng = np.random.default_rng(seed)
     points = obs.points[rng.choice(len(obs.points), size=attempts, replace=False)]
     rows = []
     shares = costs = None
     if profile:
         _kernel_ms()  # drop the pile build's records
+    peak = [0.0]
+
+    def track_speed(t):
+        peak[0] = max(peak[0], float(solver.max_speeds(pile.state, pile.control).max()))
+
     for k, point in enumerate(points):
         env.restore(snap)
         builds0 = solver.neighbor_builds
+        peak[0] = 0.0
+        env.on_frame = track_speed
         start = time.perf_counter()
         out = env.retrieve(point)
         wall = time.perf_counter() - start
+        env.on_frame = None
         frames = max(1, round(out.sim_time / FRAME_DT))
         after = model_crossings(model, pile.positions(), pile.control.garment_enabled)
         builds = solver.neighbor_builds - builds0
@@ -90,10 +127,11 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             builds=builds, substeps=frames * solver.config.substeps,
             builds_per_frame=builds / frames,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
+            max_particle_speed=peak[0],
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
-            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, {out.reason.value}, "
-            f"{after.count} crossings after")
+            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, fastest particle "
+            f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after")
     if profile:
         ms = _kernel_ms()
         whole = sum(ms.values()) or 1.0
@@ -110,12 +148,14 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
     sims = [r["sim_s"] for r in rows]
     return dict(
         scene=scene, seed=seed, schedule=solver.schedule.value,
+        contact_margin=solver.config.contact_margin,
         resolution_scale=resolution_scale, particles=model.num_particles,
         garments=pile.num_garments,
         attempts=attempts, wall_s_min=min(walls), wall_s_median=statistics.median(walls),
         sim_s_median=statistics.median(sims),
         wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
         builds_per_frame_mean=float(np.mean([r["builds_per_frame"] for r in rows])),
+        max_particle_speed_median=statistics.median(r["max_particle_speed"] for r in rows),
         dropped_candidates=max(r["dropped"] for r in rows),
         longest_neighbor_list=solver.stats.longest_list,
         crossings_before=before.count, crossings_between_garments_before=before.between_garments,
@@ -141,6 +181,9 @@ def main(argv=None) -> int:
                    choices=[s.value for s in SpringSchedule],
                    help="spring schedules to run each scene under; the first is the "
                         "reference of the wall-time ratios (default: auto)")
+    p.add_argument("--contact-margins", nargs="+", type=float, default=None,
+                   help="SolverConfig.contact_margin values (m) to run the same pile and "
+                        "attempts under, after the schedules (default: the scene's)")
     p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
     args = p.parse_args(argv)
     if args.attempts < 1 or args.seed < 0:
@@ -148,6 +191,8 @@ def main(argv=None) -> int:
     problem = pile_settings_problem(resolution_scale=args.resolution_scale)
     if problem:
         p.error(problem)
+    if args.contact_margins and not all(0 < m < 0.1 for m in args.contact_margins):
+        p.error("--contact-margins must be in (0, 0.1) m")
     import taichi_garment as tg
 
     tg.init(args.arch, kernel_profiler=args.profile)
@@ -157,25 +202,35 @@ def main(argv=None) -> int:
 
     results = []
     for scene in args.scenes:
+        # The first schedule's pile serves the margins too (each run restores its snapshot).
+        built = build_scene(scene, args.seed, log, schedule=args.schedules[0],
+                            resolution_scale=args.resolution_scale)
         runs = [run_scene(scene, args.seed, args.attempts, args.profile, log,
-                          schedule=sched, resolution_scale=args.resolution_scale)
-                for sched in args.schedules]
+                          schedule=sched, resolution_scale=args.resolution_scale,
+                          built=built if k == 0 else None)
+                for k, sched in enumerate(args.schedules)]
+        runs += [run_scene(scene, args.seed, args.attempts, args.profile, log,
+                           resolution_scale=args.resolution_scale, contact_margin=m,
+                           built=built)
+                 for m in args.contact_margins or ()]
         for r in runs:
-            r["wall_ratio_to_first_schedule"] = r["wall_s_median"] / runs[0]["wall_s_median"]
-            r["same_outcomes_as_first_schedule"] = r["outcomes"] == runs[0]["outcomes"]
+            r["wall_ratio_to_first_run"] = r["wall_s_median"] / runs[0]["wall_s_median"]
+            r["same_outcomes_as_first_run"] = r["outcomes"] == runs[0]["outcomes"]
         results += runs
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
     for r in results:
-        print(f"{r['scene']:7s} seed {r['seed']} ({r['schedule']}, "
-              f"{r['wall_ratio_to_first_schedule']:.2f}x the first schedule's wall"
-              f"{'' if r['same_outcomes_as_first_schedule'] else ', other outcomes'}): "
+        print(f"{r['scene']:7s} seed {r['seed']} ({r['schedule']}, margin "
+              f"{r['contact_margin'] * 1e3:.1f} mm, "
+              f"{r['wall_ratio_to_first_run']:.2f}x the first run's wall"
+              f"{'' if r['same_outcomes_as_first_run'] else ', other outcomes'}): "
               f"{r['particles']} particles, "
               f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
               f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
               f"simulated = {r['wall_per_sim_median']:.1f}x real time; "
-              f"{r['builds_per_frame_mean']:.2f} builds/frame; dropped "
+              f"{r['builds_per_frame_mean']:.2f} builds/frame; fastest particle "
+              f"{r['max_particle_speed_median']:.1f} m/s (median); dropped "
               f"{r['dropped_candidates']}; crossings {r['crossings_before']} settled "
               f"({r['crossings_between_garments_before']} between garments), after "
               f"{r['crossings_after']}")
