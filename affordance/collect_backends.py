@@ -13,7 +13,7 @@ import os
 from collections.abc import Iterator, Sequence
 
 from .collect_config import Backend, CollectConfig, CollectError
-from .collect_job import PILE_TRIES, PileJob, PileResult, collect_pile_retried, init_runtime
+from .collect_job import PILE_TRIES, PileJob, PileResult, collect_pile_retried, init_pool_worker
 
 __all__ = ["RAY_HINT", "ray_init", "run_piles"]
 
@@ -40,15 +40,6 @@ def run_piles(cfg: CollectConfig, jobs: list[PileJob]) -> Iterator[PileResult]:
     return _run_pool(jobs, workers)
 
 
-def _init_pool_worker(arch: str, threads: int | None) -> None:
-    import signal
-
-    # Ctrl-C reaches the whole process group: let the parent alone handle it (it stops the
-    # pool), instead of every worker dying with its own traceback.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    init_runtime(arch, threads)
-
-
 def _run_in_process(jobs: Sequence[PileJob]) -> Iterator[PileResult]:
     for job in jobs:
         yield collect_pile_retried(job)
@@ -56,7 +47,7 @@ def _run_in_process(jobs: Sequence[PileJob]) -> Iterator[PileResult]:
 
 def _run_pool(jobs: Sequence[PileJob], workers: int) -> Iterator[PileResult]:
     ctx = multiprocessing.get_context("spawn")  # fork would copy a live Taichi runtime
-    pool = ctx.Pool(min(workers, len(jobs)), initializer=_init_pool_worker,
+    pool = ctx.Pool(min(workers, len(jobs)), initializer=init_pool_worker,
                     initargs=(jobs[0].arch, jobs[0].threads))
     try:
         # chunksize 1: a worker holds one pile at a time, so an interruption loses at most

@@ -31,6 +31,7 @@ __all__ = [
     "sample_retrieval_indices",
     "sample_pick_place_indices",
     "init_runtime",
+    "init_pool_worker",
     "collect_pile",
     "collect_pile_retried",
 ]
@@ -151,6 +152,30 @@ def init_runtime(arch: str, threads: int | None) -> None:
 
     tg.ensure_init(arch, num_threads=threads)
     note_first_compile()  # each worker that finds no compiled kernel says so
+
+
+def init_pool_worker(arch: str, threads: int | None, torch_threads: bool = False,
+                     compile_note: bool = True) -> None:
+    """Initialiser of a spawned pool worker (collection and evaluation): Ctrl-C reaches the
+    whole process group, so the worker ignores it and the parent alone stops the pool
+    (instead of every worker dying with its own traceback); then the Taichi runtime on
+    ``threads`` threads, saying so when it finds no compiled kernel (``compile_note``: an
+    evaluation's parent says it once instead), and with ``torch_threads`` (workers that
+    run the networks) torch on as many: both runtimes share the worker's part of the
+    cores."""
+    import signal
+
+    import taichi_garment as tg
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if torch_threads and threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    if compile_note:
+        init_runtime(arch, threads)
+    else:
+        tg.ensure_init(arch, num_threads=threads)
 
 
 def _env_for(job: PileJob):

@@ -11,6 +11,7 @@ from typing import Any
 
 from taichi_garment.progress import COMPILE_NOTE, kernels_cached
 
+from ..collect_job import init_pool_worker
 from ..policy import AffordancePolicy, EnvAware, Policy
 from ..progress import Progress
 from .checkpoints import PolicyFactory, checkpoint_factory, find_checkpoints
@@ -99,18 +100,6 @@ def figure_policy(policies: Mapping[str, Policy]) -> str | None:
 
 
 _RUNNERS: dict[str, _SceneRunner] = {}  # a pool worker's runner per scene
-
-
-def _init_worker(arch: str, threads: int) -> None:
-    import signal
-
-    import torch
-
-    import taichi_garment as tg
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C (stops the pool)
-    torch.set_num_threads(threads)  # the worker's share of the cores, for both runtimes
-    tg.ensure_init(arch, num_threads=threads)
 
 
 def _run_pile_in_worker(task: PileTask) -> PileEpisodes:
@@ -202,8 +191,8 @@ class _LazyPool:
             # spawn: a forked child would inherit the parent's Taichi runtime and torch
             # threads.
             self._pool = multiprocessing.get_context("spawn").Pool(
-                self.config.workers, initializer=_init_worker,
-                initargs=(self.config.arch, threads))
+                self.config.workers, initializer=init_pool_worker,
+                initargs=(self.config.arch, threads, True, False))
         return self._pool.apply_async(_run_pile_in_worker, (task,))
 
     def close(self) -> None:
