@@ -13,7 +13,9 @@ import math
 import os
 import pathlib
 import shutil
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -231,10 +233,24 @@ class OutputStage:
             shutil.rmtree(self.path, ignore_errors=True)
 
     def __enter__(self) -> OutputStage:
+        # A SIGTERM (kill, a job scheduler's stop) ends a Python process without running
+        # __exit__, which left the staging folder behind; while the stage is open it
+        # raises SystemExit instead, so the stage goes as it does on Ctrl-C or an error.
+        self._old_sigterm = None
+        if threading.current_thread() is threading.main_thread():
+            self._old_sigterm = signal.signal(signal.SIGTERM, _exit_on_signal)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.discard()
+        try:
+            self.discard()
+        finally:
+            if self._old_sigterm is not None:
+                signal.signal(signal.SIGTERM, self._old_sigterm)
+
+
+def _exit_on_signal(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 __all__: Sequence[str] = [
