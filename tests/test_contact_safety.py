@@ -288,3 +288,36 @@ def test_a_fine_sheet_does_not_fall_through_a_coarse_one(ti_cpu):
     coarse, fine = x[: 15 * 15], x[15 * 15 :]
     assert fine[:, 2].min() > coarse[:, 2].max() + 0.005
     assert model_crossings(model, x).count == 0
+
+
+def _corner_yanked_over_a_sheet(margin, frames=24):
+    """Positions after the top one of two stacked sheets was yanked by one corner at 2 m/s
+    across the other (SERIAL schedule, list margin ``margin`` m)."""
+    b = tg.ModelBuilder()
+    v0, f0 = grid_cloth(12, 0.3, origin=(-0.15, -0.15, 0.01))
+    v1, f1 = grid_cloth(12, 0.3, origin=(-0.12, -0.12, 0.03))
+    b.add_cloth(v0, f0)
+    b.add_cloth(v1, f1)
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model, SolverConfig(spring_schedule="serial", contact_margin=margin))
+    run(solver, state, control, 6)
+    gripper = control.add_gripper(speed=2.0)
+    control.grasp(gripper, state, state.positions()[model.garment_slice(1)][0], radius=0.01)
+    control.follow(gripper, [(0.0, 0.0, 0.06), (0.3, 0.3, 0.04)])
+    run(solver, state, control, frames)
+    return state.positions()
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect (README Benchmarks): the list check "
+                   "bounds motion a free substep ahead, springs and tethers move particles "
+                   "further, so at a small margin the lists miss pairs between builds")
+def test_the_list_margin_changes_the_cost_never_the_result(ti_cpu):
+    # Valid lists hold every pair in reach, and only pairs in contact act (summed in index
+    # order), so the margin must not change a result. Today 6 and 20 mm agree bit for bit
+    # and 1 mm ends up to ~9 mm away.
+    reference = _corner_yanked_over_a_sheet(0.006)
+    for margin in (0.001, 0.02):
+        np.testing.assert_array_equal(_corner_yanked_over_a_sheet(margin), reference)
