@@ -236,9 +236,11 @@ class OutputStage:
         # A SIGTERM (kill, a job scheduler's stop) ends a Python process without running
         # __exit__, which left the staging folder behind; while the stage is open it
         # raises SystemExit instead, so the stage goes as it does on Ctrl-C or an error.
-        self._old_sigterm = None
+        self._old_sigterm = None  # None: this stage installed no handler
         if threading.current_thread() is threading.main_thread():
-            self._old_sigterm = signal.signal(signal.SIGTERM, _exit_on_signal)
+            previous = signal.signal(signal.SIGTERM, _exit_on_signal)
+            # signal() gives None for a handler not set from Python: the default then.
+            self._old_sigterm = signal.SIG_DFL if previous is None else previous
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
