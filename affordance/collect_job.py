@@ -145,13 +145,15 @@ class PileResult:
 _ENVS: dict[tuple, Any] = {}  # one env per settings, per worker process
 
 
-def init_runtime(arch: str, threads: int | None) -> None:
-    """Start this process's Taichi runtime (once; a pool worker starts it up front)."""
+def init_runtime(arch: str, threads: int | None, *, compile_note: bool = True) -> None:
+    """Start this process's Taichi runtime (once; a pool worker starts it up front), saying
+    so when it finds no compiled kernel (``compile_note``)."""
     import taichi_garment as tg
     from taichi_garment.progress import note_first_compile
 
     tg.ensure_init(arch, num_threads=threads)
-    note_first_compile()  # each worker that finds no compiled kernel says so
+    if compile_note:
+        note_first_compile()  # each worker that finds no compiled kernel says so
 
 
 def init_pool_worker(arch: str, threads: int | None, torch_threads: bool = False,
@@ -165,17 +167,12 @@ def init_pool_worker(arch: str, threads: int | None, torch_threads: bool = False
     cores."""
     import signal
 
-    import taichi_garment as tg
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if torch_threads and threads:
         import torch
 
         torch.set_num_threads(threads)
-    if compile_note:
-        init_runtime(arch, threads)
-    else:
-        tg.ensure_init(arch, num_threads=threads)
+    init_runtime(arch, threads, compile_note=compile_note)
 
 
 def _env_for(job: PileJob):
