@@ -166,7 +166,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
 
 def main(argv=None) -> int:
     from scenes.config import pile_settings_problem, scene_names
-    from taichi_garment.solver import SpringSchedule
+    from taichi_garment.solver import SolverConfig, SpringSchedule
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=["washer", "sofa", "basket"],
@@ -191,8 +191,11 @@ def main(argv=None) -> int:
     problem = pile_settings_problem(resolution_scale=args.resolution_scale)
     if problem:
         p.error(problem)
-    if args.contact_margins and not all(0 < m < 0.1 for m in args.contact_margins):
-        p.error("--contact-margins must be in (0, 0.1) m")
+    for margin in args.contact_margins or ():
+        try:  # SolverConfig holds the rule for a margin
+            SolverConfig(contact_margin=margin)
+        except ValueError as e:
+            p.error(f"--contact-margins {margin}: {e}")
     import taichi_garment as tg
 
     tg.init(args.arch, kernel_profiler=args.profile)

@@ -33,4 +33,5 @@ def test_margin_runs_share_one_pile_and_report_the_fastest_particle():
 def test_bad_margin_is_one_line_before_any_pile():
     out = _run("--contact-margins", "0", timeout=60)
     assert out.returncode == 2
-    assert out.stderr.strip().splitlines()[-1].endswith("--contact-margins must be in (0, 0.1) m")
+    assert out.stderr.strip().splitlines()[-1].endswith(
+        "--contact-margins 0.0: contact_margin must be in (0, 0.1) m")
