@@ -178,15 +178,13 @@ def test_failed_evaluation_leaves_nothing_and_keeps_the_old_report(tmp_path, no_
     assert (out / "results.json").read_text() == '{"old": true}'
 
 
-def test_a_sigterm_leaves_no_staging_folder(tmp_path):
+def test_a_sigterm_leaves_no_staging_folder(tmp_path, checkout_env):
     # kill / a scheduler's stop: Python would end without cleanup; an open OutputStage
     # turns the signal into SystemExit, so its half-written staging folder goes too.
-    import pathlib
     import signal
     import subprocess
     import sys
 
-    root = pathlib.Path(__file__).resolve().parents[1]
     script = (
         "import sys, time\n"
         "from taichi_garment.validation import OutputStage\n"
@@ -195,10 +193,8 @@ def test_a_sigterm_leaves_no_staging_folder(tmp_path):
         "    print('staged', flush=True)\n"
         "    time.sleep(60)\n"
     )
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        p for p in (str(root), os.environ.get("PYTHONPATH", "")) if p)}
     proc = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "eval")],
-                            stdout=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, text=True, env=checkout_env)
     try:
         assert proc.stdout.readline().strip() == "staged"
         assert len(list(tmp_path.iterdir())) == 1  # the staging folder, while it runs

@@ -1,24 +1,20 @@
 """benchmarks/retrieval.py as a script: its JSON, the margin runs on one pile, bad input."""
 
 import json
-import os
 import pathlib
 import subprocess
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-BENCH = ROOT / "benchmarks" / "retrieval.py"
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(
-    p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)}
+BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "retrieval.py"
 
 
-def _run(*args, timeout=600):
+def _run(env, *args, timeout=600):
     return subprocess.run([sys.executable, str(BENCH), *args], capture_output=True, text=True,
-                          timeout=timeout, env=ENV)
+                          timeout=timeout, env=env)
 
 
-def test_margin_runs_share_one_pile_and_report_the_fastest_particle():
-    out = _run("--scenes", "sofa", "--resolution-scale", "4", "--attempts", "1",
+def test_margin_runs_share_one_pile_and_report_the_fastest_particle(checkout_env):
+    out = _run(checkout_env, "--scenes", "sofa", "--resolution-scale", "4", "--attempts", "1",
                "--contact-margins", "0.003", "--json")
     assert out.returncode == 0, out.stderr
     first, margin = json.loads(out.stdout)
@@ -30,8 +26,8 @@ def test_margin_runs_share_one_pile_and_report_the_fastest_particle():
     assert 0.1 < first["max_particle_speed_median"] < 40.0
 
 
-def test_bad_margin_is_one_line_before_any_pile():
-    out = _run("--contact-margins", "0", timeout=60)
+def test_bad_margin_is_one_line_before_any_pile(checkout_env):
+    out = _run(checkout_env, "--contact-margins", "0", timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip().splitlines()[-1].endswith(
         "--contact-margins 0.0: contact_margin must be in (0, 0.1) m")

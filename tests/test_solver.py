@@ -1,7 +1,6 @@
 """Physics of the cloth engine, asserted with tolerances."""
 
 import json
-import os
 import pathlib
 import pickle
 import subprocess
@@ -28,17 +27,12 @@ def test_import_does_not_initialise_taichi():
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
 
 
-def test_json_benchmark_output_is_pure_json():
+def test_json_benchmark_output_is_pure_json(checkout_env):
     # Taichi prints a banner and "Starting on arch" to stdout; --json consumers need JSON only.
-    root = pathlib.Path(__file__).resolve().parents[1]
-    bench = root / "benchmarks" / "cloth_step.py"
-    # The checkout's package, whatever else this interpreter has installed (a script's
-    # sys.path starts at its own folder, not at the working directory as with -m).
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        p for p in (str(root), os.environ.get("PYTHONPATH", "")) if p)}
+    bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "cloth_step.py"
     out = subprocess.run(
         [sys.executable, str(bench), "--arch", "cpu", "--cloths", "1", "--seconds", "0.05",
-         "--json"], capture_output=True, text=True, timeout=600, env=env,
+         "--json"], capture_output=True, text=True, timeout=600, env=checkout_env,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)
