@@ -10,7 +10,9 @@ Per scene (scene defaults: garment count, resolution, solver): the pile of ``--s
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
 snapshot of it (restored before each). Printed per scene: particles, wall s and simulated s
 per attempt (min / median), their ratio (1.0 is real time), neighbour-list builds per frame,
-dropped contact candidates, the fastest particle of each attempt (m/s, at frame ends: what
+substeps run again per frame (their lists were not valid for the positions their contact
+passes read), dropped contact candidates, substeps that may have missed a contact
+(``ContactStats.missed``), the fastest particle of each attempt (m/s, at frame ends: what
 a neighbour-list rebuild rule has to follow), edge-triangle crossings
 (diagnostics.model_crossings) in the settled pile and after each attempt, and with
 ``--profile`` the share of kernel time per
@@ -20,7 +22,7 @@ With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) or
 ``--contact-margins`` (``SolverConfig.contact_margin``, m) each scene runs the same pile
 (built once, at the scene's solver settings) and attempts under each, and reports each
 one's median wall time as a ratio to the first's (PARTITIONED and SERIAL give the same
-results, so the same outcomes; another margin may not, see README "Benchmarks").
+results, and so does any margin while no substep misses a contact: the same outcomes).
 Progress goes to stderr.
 """
 
@@ -113,6 +115,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
     for k, point in enumerate(points):
         env.restore(snap)
         builds0 = solver.neighbor_builds
+        redos0, missed0 = solver.stats.redos, solver.stats.missed
         peak[0] = 0.0
         env.on_frame = track_speed
         start = time.perf_counter()
@@ -126,11 +129,14 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
             builds=builds, substeps=frames * solver.config.substeps,
             builds_per_frame=builds / frames,
+            redos_per_frame=(solver.stats.redos - redos0) / frames,
+            missed_substeps=solver.stats.missed - missed0,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
             max_particle_speed=peak[0],
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
-            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, fastest particle "
+            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, "
+            f"{rows[-1]['redos_per_frame']:.2f} substeps run again/frame, fastest particle "
             f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after")
     if profile:
         ms = _kernel_ms()
@@ -155,6 +161,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         sim_s_median=statistics.median(sims),
         wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
         builds_per_frame_mean=float(np.mean([r["builds_per_frame"] for r in rows])),
+        redos_per_frame_mean=float(np.mean([r["redos_per_frame"] for r in rows])),
+        missed_substeps=sum(r["missed_substeps"] for r in rows),
         max_particle_speed_median=statistics.median(r["max_particle_speed"] for r in rows),
         dropped_candidates=max(r["dropped"] for r in rows),
         longest_neighbor_list=solver.stats.longest_list,
@@ -232,9 +240,11 @@ def main(argv=None) -> int:
               f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
               f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
               f"simulated = {r['wall_per_sim_median']:.1f}x real time; "
-              f"{r['builds_per_frame_mean']:.2f} builds/frame; fastest particle "
+              f"{r['builds_per_frame_mean']:.2f} builds/frame, "
+              f"{r['redos_per_frame_mean']:.2f} substeps run again/frame; fastest particle "
               f"{r['max_particle_speed_median']:.1f} m/s (median); dropped "
-              f"{r['dropped_candidates']}; crossings {r['crossings_before']} settled "
+              f"{r['dropped_candidates']}, substeps that may have missed a contact "
+              f"{r['missed_substeps']}; crossings {r['crossings_before']} settled "
               f"({r['crossings_between_garments_before']} between garments), after "
               f"{r['crossings_after']}")
         if r["kernel_time_share"]:

@@ -16,9 +16,22 @@ vec3 = ti.math.vec3
 # The neighbour-list validity check works on blocks of particles: block b holds the
 # particles spread[spread_starts[b]:spread_starts[b + 1]] (compact patches of one garment,
 # see solver.spread_blocks); boxes[DISP_LO, b]..boxes[DISP_HI, b] bound their displacements
-# (m) since the last neighbour build, boxes[BUILD_LO, b]..boxes[BUILD_HI, b] their
-# positions (m) then.
-DISP_LO, DISP_HI, BUILD_LO, BUILD_HI = range(4)
+# (m) since the last neighbour build a free substep ahead, boxes[SEEN_LO, b]..boxes[SEEN_HI,
+# b] those of the positions this substep's contact passes read, boxes[BUILD_LO,
+# b]..boxes[BUILD_HI, b] their positions (m) at the build.
+DISP_LO, DISP_HI, BUILD_LO, BUILD_HI, SEEN_LO, SEEN_HI = range(6)
+#: What the substep kernels return when their own contact passes may have missed a pair
+#: (the lists were not valid for the positions they read): the solver undoes the
+#: substep, builds and runs it again.
+LISTS_MISSED = 1e30
+#: Runs of one substep at most (see LISTS_MISSED): a second on lists built at its start,
+#: then runs on lists of a wider margin (see :func:`_redo_margin`); one still missing a
+#: pair after that is kept (``ContactStats.missed``, warned about).
+MAX_SUBSTEP_RUNS = 4
+#: The hash cell's size over the reach of a query (2 max radius + margin): a little
+#: more, so rounding never adds a row of cells to the scan.
+CELL_SLACK = 1.0 + 1e-4
+
 # Loops over those blocks run as this many tasks of consecutive blocks (see CHUNK): a few
 # per CPU thread balance the load.
 SPREAD_TASKS = 16
@@ -28,6 +41,14 @@ SPREAD_TASKS = 16
 # runs on one thread. Loops over such items stride by CHUNK: item k is iteration
 # k * CHUNK, alone in its chunk, and each chunk can go to another thread.
 CHUNK = 512
+
+
+@ti.func
+def _cell(contact, margin):
+    """The hash cell (m) for lists of ``margin`` m: ``contact`` m is twice the largest
+    contact radius (see :func:`build_neighbors`)."""
+    return (contact + margin) * CELL_SLACK
+
 
 # Static per-particle properties, one vector each (fewer kernel arguments, ~7 us each per
 # launch): inverse mass 1/kg, contact radius m, collider thickness m, square roots of the
@@ -452,12 +473,13 @@ def _build_lists(
     bucket_start: ti.template(), bucket_items: ti.template(), bucket_points: ti.template(),
     own_count: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
     longest: ti.template(), spread: ti.template(), spread_starts: ti.template(),
-    boxes: ti.template(), cell, margin,
+    boxes: ti.template(), list_margin: ti.template(), cell, margin,
 ):
     """The work of :func:`build_neighbors`; ``stride`` is CHUNK where its loops run in
     parallel (at the top of a kernel), 1 where they run in a serial loop."""
     mask = bucket_start.shape[0] - 3
     longest[0] = 0
+    list_margin[0] = margin
     _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
                     bucket_points, 1.0 / cell, mask)
     for i in range(x.shape[0]):
@@ -506,30 +528,32 @@ def build_neighbors(
     spread: IArr,
     spread_starts: IArr,
     boxes: Vec3Arr2,
-    cell: ti.f32,
+    list_margin: FArr,
+    contact: ti.f32,
     margin: ti.f32,
 ):
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
     that may collide with it and lies within 2 max(r_i, r_j) + ``margin`` m, in rows of
     ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
     lists are incomplete and the solver builds again with longer rows. Records x_build =
-    x (N,3) m and the boxes of enabled positions per block of particles (see ``spread`` at
-    the top of this module) in ``boxes`` (4, B) for the validity check of
-    :func:`lists_excess`.
+    x (N,3) m, the margin in ``list_margin`` (1,) m and the boxes of enabled positions per
+    block of particles (see ``spread`` at the top of this module) in ``boxes`` (6, B) for
+    the validity checks of :func:`lists_excess` and :func:`substep_partitioned`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
-    radius m); ``cell`` m >= twice the largest radius + ``margin`` keeps each scan to 3 x 3
-    rows. Each pair is found once, by the particle that owns it (:func:`_owns`), which
-    searches only as far as its own radius needs: a fine garment's particles no longer
-    scan the sphere a coarse garment's contact distance needs. ``own_count`` (N,) keeps
-    how many each found; a second pass adds the owner to each partner's row (atomic
-    slots, in any order). Rows are then sorted by index, so they do not depend on the
-    order candidates were visited or added in: deterministic.
+    radius m); a hash cell of ``contact`` (twice the largest radius) + ``margin`` m keeps
+    each scan to 3 x 3 rows. Each pair is found once, by the particle that owns it
+    (:func:`_owns`), which searches only as far as its own radius needs: a fine garment's
+    particles no longer scan the sphere a coarse garment's contact distance needs.
+    ``own_count`` (N,) keeps how many each found; a second pass adds the owner to each
+    partner's row (atomic slots, in any order). Rows are then sorted by index, so they do
+    not depend on the order candidates were visited or added in: deterministic.
     """
     _build_lists(CHUNK, x, x_build, rest, radius, garment, enabled, excl_offsets,
                  excl_indices, bucket_of, bucket_start, bucket_items, bucket_points, own_count,
-                 nbr, nbr_count, longest, spread, spread_starts, boxes, cell, margin)
+                 nbr, nbr_count, longest, spread, spread_starts, boxes, list_margin,
+                 _cell(contact, margin), margin)
 
 
 @ti.func
@@ -554,9 +578,11 @@ def _box_gap(lo_a, hi_a, lo_b, hi_b):
 
 
 @ti.func
-def _lists_excess(boxes: ti.template(), margin, contact):
+def _lists_excess(boxes: ti.template(), margin, contact, disp: ti.template()):
     """Whether the neighbour lists may miss a contact: the excess (m) of the first pair of
-    blocks found that may, else a value <= 0.
+    blocks found that may, else a value <= 0. ``disp``: the row of the boxes of
+    displacements to judge, DISP_LO (a free substep ahead: whether to build before it)
+    or SEEN_LO (what the contact passes read: whether they may have missed a pair).
 
     For blocks a, b of particles, with boxes of displacement since the build and of
     position at the build (see ``spread`` above): particles i of a and j of b have closed
@@ -572,8 +598,8 @@ def _lists_excess(boxes: ti.template(), margin, contact):
     hi = vec3(-1e30)
     ti.loop_config(serialize=True)
     for a in range(nb):
-        lo = ti.min(lo, boxes[DISP_LO, a])
-        hi = ti.max(hi, boxes[DISP_HI, a])
+        lo = ti.min(lo, boxes[disp, a])
+        hi = ti.max(hi, boxes[disp + 1, a])
     # The box of all displacements bounds every pair: within the margin (a settled
     # scene), the pairs need no look.
     found = -margin
@@ -581,11 +607,11 @@ def _lists_excess(boxes: ti.template(), margin, contact):
         found = ti.min(0.0, (hi - lo).norm() - margin)
     ti.loop_config(serialize=True)
     for a in range(nb):
-        if found == 0.0 and boxes[DISP_LO, a][0] <= boxes[DISP_HI, a][0]:
+        if found == 0.0 and boxes[disp, a][0] <= boxes[disp + 1, a][0]:
             for b in range(a, nb):
-                if boxes[DISP_LO, b][0] <= boxes[DISP_HI, b][0]:
-                    bound = ti.max(boxes[DISP_HI, a] - boxes[DISP_LO, b],
-                                   boxes[DISP_HI, b] - boxes[DISP_LO, a]).norm()
+                if boxes[disp, b][0] <= boxes[disp + 1, b][0]:
+                    bound = ti.max(boxes[disp + 1, a] - boxes[disp, b],
+                                   boxes[disp + 1, b] - boxes[disp, a]).norm()
                     if bound > margin:
                         gap = _box_gap(boxes[BUILD_LO, a], boxes[BUILD_HI, a],
                                        boxes[BUILD_LO, b], boxes[BUILD_HI, b])
@@ -622,18 +648,48 @@ def _measure_displacements(
 @ti.kernel
 def lists_excess(
     x: Vec3Arr, v: Vec3Arr, x_build: Vec3Arr, enabled: IArr, spread: IArr,
-    spread_starts: IArr, boxes: Vec3Arr2, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32,
-    margin: ti.f32, contact: ti.f32,
+    spread_starts: IArr, boxes: Vec3Arr2, list_margin: FArr, gx: ti.f32, gy: ti.f32,
+    gz: ti.f32, h: ti.f32, contact: ti.f32,
 ) -> ti.f32:
     """The check of :func:`_lists_excess` (m; > 0: rebuild) for the current state.
 
     ``spread`` (N,) particles in block order, ``spread_starts`` (B+1,) where each block
-    starts in it, ``boxes`` (4, B) vec3 (see the top of this module); gravity (gx, gy, gz)
-    m/s^2; ``contact`` m is twice the largest contact radius.
+    starts in it, ``boxes`` (6, B) vec3 (see the top of this module), ``list_margin``
+    (1,) m the margin the lists were built with; gravity (gx, gy, gz) m/s^2; ``contact``
+    m is twice the largest contact radius.
     """
     _measure_displacements(CHUNK, x, v, x_build, enabled, spread, spread_starts, boxes,
                            vec3(gx, gy, gz), h)
-    return _lists_excess(boxes, margin, contact)
+    return _lists_excess(boxes, list_margin[0], contact, DISP_LO)
+
+
+#: m, the largest margin a substep run again is given (see :func:`_redo_margin`).
+MAX_REDO_MARGIN = 0.1
+
+
+@ti.func
+def _redo_margin(boxes: ti.template(), margin):
+    """The list margin (m) for running again a substep whose contact passes closed
+    particles in by more than ``margin`` m although its lists were built at its start:
+    the spread of those displacements (SEEN boxes: a bound on how far any two particles
+    closed in) with a quarter to spare, at least twice ``margin``, at most
+    MAX_REDO_MARGIN."""
+    lo = vec3(1e30)
+    hi = vec3(-1e30)
+    ti.loop_config(serialize=True)
+    for a in range(boxes.shape[1]):
+        lo = ti.min(lo, boxes[SEEN_LO, a])
+        hi = ti.max(hi, boxes[SEEN_HI, a])
+    spread = 0.0
+    if lo[0] <= hi[0]:
+        spread = (hi - lo).norm()
+    return ti.min(MAX_REDO_MARGIN, ti.max(2.0 * margin, 1.25 * spread))
+
+
+@ti.kernel
+def redo_margin(boxes: Vec3Arr2, list_margin: FArr) -> ti.f32:
+    """:func:`_redo_margin` (m) of the substep just run on lists of ``list_margin`` (1,) m."""
+    return _redo_margin(boxes, list_margin[0])
 
 
 #: A collider's signed distance changes at most 1/ROOM_FACTOR m per m moved: 1 for the
@@ -774,6 +830,12 @@ def substep_colored(
     nbr: IArr2,
     nbr_count: IArr,
     contacts: IArr2,
+    x_build: Vec3Arr,
+    v_start: Vec3Arr,
+    spread: IArr,
+    spread_starts: IArr,
+    boxes: Vec3Arr2,
+    list_margin: FArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -789,7 +851,8 @@ def substep_colored(
     inv_h: ti.f32,
     relaxation: ti.f32,
     read: ti.i32,
-):
+    contact: ti.f32,
+) -> ti.f32:
     """One XPBD substep of h seconds, fused into one launch (the many-thread schedule):
 
     1. predict positions under gravity (grasped particles follow their gripper);
@@ -799,6 +862,9 @@ def substep_colored(
        Jacobi pass over the neighbour lists;
     3. push particles out of the colliders with friction; v = (x - x_prev) / h.
 
+    Returns LISTS_MISSED where the lists were not valid for the positions the contact
+    passes read (see :func:`substep_partitioned`), else 0.
+
     Gravity comes as three scalars (gx, gy, gz) m/s^2: a vector argument costs ~25 us
     per launch in Taichi's Python layer, an ndarray ~7 us, a scalar ~1.5 us.
     """
@@ -807,6 +873,8 @@ def substep_colored(
     for it in ti.static(range(iterations)):
         if ti.static(it == 0 or it - 1 >= contact_from):
             for i in x:
+                if ti.static(it == 0):
+                    v_start[i] = v[i]
                 _begin_iteration(i, it, contact_from, x, v, x_prev, x_pred, w, dx, props,
                                  enabled, attach, attach_offset, handles, alpha, inv_h,
                                  gravity, h)
@@ -816,11 +884,41 @@ def substep_colored(
         for i in x:
             _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
         if ti.static(it >= contact_from):
+            for b in range(boxes.shape[1]):
+                _add_seen(b, it > contact_from, x, x_build, enabled, spread, spread_starts,
+                          boxes)
             _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, contacts,
                           (read + it - contact_from) % 2, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
                          room, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, inv_h)
+    result = 0.0
+    if ti.static(contact_from < iterations):
+        if _lists_excess(boxes, list_margin[0], contact, SEEN_LO) > 0.0:
+            result = LISTS_MISSED
+    return result
+
+
+@ti.func
+def _add_seen(
+    b, more: ti.template(), x: ti.template(), x_build: ti.template(), enabled: ti.template(),
+    spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(),
+):
+    """Grow block b's SEEN box (``more``; else start it) by its enabled particles'
+    displacements (m) since the build at the positions ``x`` a contact pass reads."""
+    lo = vec3(1e30)
+    hi = vec3(-1e30)
+    if ti.static(more):
+        lo = boxes[SEEN_LO, b]
+        hi = boxes[SEEN_HI, b]
+    for k in range(spread_starts[b], spread_starts[b + 1]):
+        i = spread[k]
+        if enabled[i] != 0:
+            d = x[i] - x_build[i]
+            lo = ti.min(lo, d)
+            hi = ti.max(hi, d)
+    boxes[SEEN_LO, b] = lo
+    boxes[SEEN_HI, b] = hi
 
 
 @ti.func
@@ -845,15 +943,17 @@ def _substep_blocks(
     attach_offset: ti.template(), handles: ti.template(), tether: ti.template(),
     tether_length: ti.template(), pairs: ti.template(), params: ti.template(),
     blocks: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
-    contacts: ti.template(), x_build: ti.template(),
+    contacts: ti.template(), x_build: ti.template(), v_start: ti.template(),
     spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(),
     ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
     coll_i: ti.template(), coll_f: ti.template(), num_colliders, alpha, gravity, h, inv_h,
     relaxation, read,
 ):
-    """The work of :func:`substep_partitioned` but its check; ``stride`` is CHUNK where
+    """The work of :func:`substep_partitioned` but its checks; ``stride`` is CHUNK where
     its loops run in parallel (at the top of a kernel), 1 where they run in a serial loop
-    (:func:`step_frame_serial`): the same operations in the same order per particle."""
+    (:func:`step_frame_serial`): the same operations in the same order per particle.
+    Keeps the velocities at the start in ``v_start`` (the positions are in x_prev), so a
+    substep whose contact passes may have missed a pair can be undone."""
     inv_h2 = inv_h * inv_h
     num_blocks = blocks.shape[0] - 2
     n = x.shape[0]
@@ -864,6 +964,7 @@ def _substep_blocks(
             b = t // stride
             for i in range(blocks[b][0], blocks[b + 1][0]):
                 if ti.static(it == 0):
+                    v_start[i] = v[i]
                     _predict(i, x, v, x_prev, x_pred, w, props, enabled, attach, attach_offset,
                              handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
@@ -879,8 +980,14 @@ def _substep_blocks(
             for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
             if ti.static(it >= contact_from):
+                # The positions the next contact pass reads, and the box of their
+                # displacements since the build per block (over all of the substep's
+                # passes): whether the lists held every pair in reach for them.
                 for i in range(n):
                     x_seen[i] = x[i]
+                for b in range(boxes.shape[1]):
+                    _add_seen(b, it > contact_from, x, x_build, enabled, spread,
+                              spread_starts, boxes)
     num_spread = boxes.shape[1]
     for t in range(SPREAD_TASKS * stride):
         if t % stride != 0:
@@ -931,6 +1038,7 @@ def substep_partitioned(
     nbr_count: IArr,
     contacts: IArr2,
     x_build: Vec3Arr,
+    v_start: Vec3Arr,
     spread: IArr,
     spread_starts: IArr,
     boxes: Vec3Arr2,
@@ -949,12 +1057,15 @@ def substep_partitioned(
     inv_h: ti.f32,
     relaxation: ti.f32,
     read: ti.i32,
-    margin: ti.f32,
+    list_margin: FArr,
     contact: ti.f32,
 ) -> ti.f32:
     """The substep of :func:`substep_colored` on a few CPU threads, with springs in blocks;
     returns the neighbour-list check of :func:`lists_excess` for the next substep (m; > 0:
-    rebuild; 0 without cloth contact).
+    rebuild; 0 without cloth contact), or LISTS_MISSED where the lists were not valid for
+    the positions this substep's contact passes read (a particle moved further than the
+    free substep the check before it predicted, as springs and tethers pull): undo it
+    (x = x_prev, v = ``v_start``), build, run it again.
 
     ``blocks`` (B+2,) of (first particle, first spring): block b owns particles
     [blocks[b][0], blocks[b+1][0]) and springs [blocks[b][1], blocks[b+1][1]) joining
@@ -971,13 +1082,25 @@ def substep_partitioned(
     """
     _substep_blocks(CHUNK, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam, props,
                     room, enabled, attach, attach_offset, handles, tether, tether_length, pairs,
-                    params, blocks, nbr, nbr_count, contacts, x_build, spread, spread_starts,
-                    boxes, ops, prim_i, prim_f, grid, coll_i, coll_f, num_colliders, alpha,
-                    vec3(gx, gy, gz), h, inv_h, relaxation, read)
+                    params, blocks, nbr, nbr_count, contacts, x_build, v_start, spread,
+                    spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                    num_colliders, alpha, vec3(gx, gy, gz), h, inv_h, relaxation, read)
     result = 0.0
     if ti.static(contact_from < iterations):
-        result = _lists_excess(boxes, margin, contact)
+        margin = list_margin[0]
+        if _lists_excess(boxes, margin, contact, SEEN_LO) > 0.0:
+            result = LISTS_MISSED
+        else:
+            result = _lists_excess(boxes, margin, contact, DISP_LO)
     return result
+
+
+@ti.kernel
+def undo_substep(x: Vec3Arr, v: Vec3Arr, x_prev: Vec3Arr, v_start: Vec3Arr):
+    """Back to the start of the last substep: x = x_prev, v = v_start (N,) m, m/s."""
+    for i in x:
+        x[i] = x_prev[i]
+        v[i] = v_start[i]
 
 
 @ti.kernel
@@ -1010,6 +1133,7 @@ def step_frame_serial(
     nbr_count: IArr,
     contacts: IArr2,
     x_build: Vec3Arr,
+    v_start: Vec3Arr,
     spread: IArr,
     spread_starts: IArr,
     boxes: Vec3Arr2,
@@ -1024,6 +1148,7 @@ def step_frame_serial(
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
     own_count: IArr,
     longest: IArr,
+    list_margin: FArr,
     ops: ti.types.ndarray(),
     prim_i: ti.types.ndarray(),
     prim_f: ti.types.ndarray(),
@@ -1040,7 +1165,6 @@ def step_frame_serial(
     read: ti.i32,
     margin: ti.f32,
     contact: ti.f32,
-    cell: ti.f32,
 ):
     """Substeps ``first`` .. ``substeps - 1`` of a frame of :func:`substep_partitioned`
     substeps, with the neighbour-list checks and builds between them, in one launch on
@@ -1049,10 +1173,15 @@ def step_frame_serial(
 
     ``lists_state``: 0 the lists are invalid (build first), 1 valid (check first), 2 just
     built. ``read`` is the contact-count row of the frame's first substep (it alternates
-    per contact pass). ``frame_out`` (4,) gets the substep it stopped at (``substeps``:
-    done; less: a build found a list longer than the rows of ``nbr``, so the lists are
-    invalid: grow the rows, build and call again from there with state 2), the state of
-    the lists after it (0 or 1), the builds that fitted, and the longest list built.
+    per contact pass). Lists are built with ``margin`` m, or a wider one for a substep
+    run again (see :func:`_redo_margin`); ``list_margin`` (1,) m holds the margin of the
+    lists held. ``frame_out`` (6,) gets the substep it stopped at (``substeps``: done;
+    less: a build found a list longer than the rows of ``nbr``, so the lists are invalid:
+    grow the rows, build with ``list_margin`` and call again from there with state 2), the
+    state of the lists after it (0 or 1), the builds that fitted, the longest list built,
+    the substeps run again (see LISTS_MISSED), the builds of a wider margin for them and
+    the substeps kept although their last run still found its lists invalid (after
+    MAX_SUBSTEP_RUNS runs): (7,) in all.
     """
     gravity = vec3(gx, gy, gz)
     with_lists = ti.static(contact_from < iterations)
@@ -1060,8 +1189,14 @@ def step_frame_serial(
     sub = first
     check = lists_state == 1
     valid = lists_state != 0
+    fresh = lists_state == 2  # the lists were built at this substep's start
     builds = 0
     most = 0
+    redos = 0
+    widened = 0
+    missed = 0
+    runs = 0  # of this substep so far
+    build_margin = margin
     stopped = substeps
     excess = 0.0
     while sub < substeps:
@@ -1069,13 +1204,15 @@ def step_frame_serial(
             if check:
                 _measure_displacements(1, x, v, x_build, enabled, spread, spread_starts,
                                        boxes, gravity, h)
-                excess = _lists_excess(boxes, margin, contact)
+                excess = _lists_excess(boxes, list_margin[0], contact, DISP_LO)
                 check = False
             if not valid or excess > 0.0:
                 _build_lists(1, x, x_build, rest, radius, garment, enabled, excl_offsets,
                              excl_indices, bucket_of, bucket_start, bucket_items,
                              bucket_points, own_count, nbr, nbr_count, longest, spread,
-                             spread_starts, boxes, cell, margin)
+                             spread_starts, boxes, list_margin, _cell(contact, build_margin),
+                             build_margin)
+                fresh = True
                 most = ti.max(most, longest[0])
                 valid = longest[0] <= nbr.shape[1]
                 if not valid:
@@ -1085,14 +1222,38 @@ def step_frame_serial(
         alpha = ti.cast(sub + 1, ti.f32) / ti.cast(substeps, ti.f32)
         _substep_blocks(1, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam,
                         props, room, enabled, attach, attach_offset, handles, tether, tether_length,
-                        pairs, params, blocks, nbr, nbr_count, contacts, x_build, spread,
-                        spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
+                        pairs, params, blocks, nbr, nbr_count, contacts, x_build, v_start,
+                        spread, spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
                         num_colliders, alpha, gravity, h, inv_h, relaxation,
                         (read + sub * passes) % 2)
+        runs += 1
+        again = False
         if ti.static(with_lists):
-            excess = _lists_excess(boxes, margin, contact)
-        sub += 1
+            lists_margin = list_margin[0]
+            if _lists_excess(boxes, lists_margin, contact, SEEN_LO) > 0.0:
+                if runs < MAX_SUBSTEP_RUNS:  # undo it (see LISTS_MISSED), build, again
+                    if fresh:
+                        build_margin = _redo_margin(boxes, lists_margin)
+                        widened += 1
+                    for i in range(x.shape[0]):
+                        x[i] = x_prev[i]
+                        v[i] = v_start[i]
+                    redos += 1
+                    valid = False
+                    again = True
+                else:
+                    missed += 1
+                    valid = False  # not valid for what comes next either
+            excess = _lists_excess(boxes, lists_margin, contact, DISP_LO)
+        if not again:
+            sub += 1
+            runs = 0
+            build_margin = margin
+        fresh = False
     frame_out[0] = stopped
     frame_out[1] = ti.cast(valid, ti.i32)
     frame_out[2] = builds
     frame_out[3] = most
+    frame_out[4] = redos
+    frame_out[5] = widened
+    frame_out[6] = missed

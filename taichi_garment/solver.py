@@ -14,9 +14,14 @@ evaluated for them (see :func:`kernels._collide`), again without changing a resu
 
 Cloth contact reads neighbour lists built with a margin and rebuilt only when particles
 near each other may have closed in by more than it (see :func:`kernels.lists_excess`);
-the lists grow to hold every candidate, never drop one. A grasp adds long-range
-attachments (tethers to the grasped particles at their rest geodesic distance), which
-bound the stretch of a lifted garment.
+the lists grow to hold every candidate, never drop one. That check looks one free substep
+ahead; springs, tethers and contacts can move a particle further, so each substep also
+checks the positions its contact passes actually read, and a substep whose lists were not
+valid for them is undone, the lists built and the substep run again
+(``ContactStats.redos``; where lists built at its start were not valid either, with a
+wider margin): the contact passes see every pair in reach, so the margin changes the
+cost, never a result. A grasp adds long-range attachments (tethers to the grasped
+particles at their rest geodesic distance), which bound the stretch of a lifted garment.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import warnings
 
 import numpy as np
 import taichi as ti
@@ -236,6 +242,7 @@ class Solver:
         self._x_prev = ti.ndarray(ti.math.vec3, shape=n)
         self._x_pred = ti.ndarray(ti.math.vec3, shape=n)
         self._x_build = ti.ndarray(ti.math.vec3, shape=n)
+        self._v_start = ti.ndarray(ti.math.vec3, shape=n)  # m/s, at the substep's start
         self._w = ti.ndarray(ti.f32, shape=n)
         # COLORED: the contact corrections (m); PARTITIONED: the positions (m) its folded
         # contact passes read (see kernels.substep_partitioned).
@@ -259,13 +266,12 @@ class Solver:
         spread, spread_starts = spread_blocks(model.data)
         self._spread = _ndarray(spread, ti.i32)
         self._spread_starts = _ndarray(spread_starts, ti.i32)
-        self._boxes = ti.ndarray(ti.math.vec3, shape=(4, spread_starts.shape[0] - 1))
+        self._boxes = ti.ndarray(ti.math.vec3, shape=(6, spread_starts.shape[0] - 1))
         self._measure = ti.ndarray(ti.f32, shape=(model.num_garments, 2))
-        # Query spheres reach 2 max radius + margin <= one cell (a little less, so
-        # rounding never adds a row of cells to the scan; finer cells cost more per row
-        # than they save in candidates).
-        reach = 2.0 * model.max_contact_radius + self.config.contact_margin
-        self._cell = reach * (1.0 + 1e-4)
+        # The margin (m) the lists held were built with: the config's, or a wider one
+        # for a substep run again (kernels._redo_margin); builds write it, checks read it.
+        self._list_margin = ti.ndarray(ti.f32, shape=1)
+        self._list_margin.fill(self.config.contact_margin)
         self.stats = ContactStats()
         self._built_for = None
         self._substep_partitioned = _Launcher(kernels.substep_partitioned)
@@ -273,8 +279,10 @@ class Solver:
         self._lists_excess = _Launcher(kernels.lists_excess)
         self._build = _Launcher(kernels.build_neighbors)
         self._measure_particles = _Launcher(kernels.measure_particles)
+        self._undo_substep = _Launcher(kernels.undo_substep)
+        self._redo_margin = _Launcher(kernels.redo_margin)
         self._step_frame_serial = _Launcher(kernels.step_frame_serial)
-        self._frame_out = ti.ndarray(ti.i32, shape=4)
+        self._frame_out = ti.ndarray(ti.i32, shape=7)
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
         # The Model's static per-particle arrays in one (see kernels.Props).
@@ -356,7 +364,8 @@ class Solver:
     def _step_substeps(self, x, v, control: Control, tether, contact_from: int, h: float,
                        key) -> None:
         """One frame of the PARTITIONED or COLORED schedule: a launch per substep, with the
-        neighbour-list checks and builds between them."""
+        neighbour-list checks and builds between them, and each substep whose contact
+        passes read positions its lists were not valid for undone and run again."""
         cfg, model = self.config, self.model
         gx, gy, gz = model.gravity
         colliders = model.colliders
@@ -365,41 +374,63 @@ class Solver:
         contact_passes = cfg.iterations - contact_from
         excess = 0.0
         for sub in range(cfg.substeps):
+            fresh = False  # lists built at this substep's start
             if cfg.cloth_contact:
                 if self._built_for == key and (sub == 0 or not partitioned):
                     # The partitioned substep returns the check for the next one; at a frame
                     # start the state may have been set from outside since.
                     excess = self._lists_excess(
                         x, v, self._x_build, control.enabled_d, self._spread,
-                        self._spread_starts, self._boxes, gx, gy, gz, h, cfg.contact_margin,
+                        self._spread_starts, self._boxes, self._list_margin, gx, gy, gz, h,
                         contact,
                     )  # fmt: skip
                 if self._built_for != key or excess > 0.0:
                     self._build_neighbors(x, control)
-                    self._built_for = key
+                    self._built_for, fresh = key, True
             alpha = (sub + 1) / cfg.substeps
-            if partitioned:
-                excess = self._substep_partitioned(
-                    cfg.iterations, contact_from, x, v, self._x_prev, self._x_pred, self._w,
-                    self._dx, self._lam, self._props, self._room, control.enabled_d,
-                    control.attach_d, control.attach_offset_d, control.handle_d, tether,
-                    control.tether_length_d, self._pairs, self._params,
-                    self._blocks, self._nbr, self._nbr_count, self._contacts, self._x_build,
-                    self._spread, self._spread_starts, self._boxes,
-                    *colliders.args, colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
-                    cfg.contact_relaxation, self._read, cfg.contact_margin, contact,
-                )  # fmt: skip
-            else:
-                self._substep_colored(
-                    self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
-                    self._x_pred, self._w, self._dx, self._lam, self._props, self._room,
-                    control.enabled_d, control.attach_d, control.attach_offset_d,
-                    control.handle_d, tether, control.tether_length_d, model.spring_pairs_d,
-                    model.spring_params_d, model.color_offsets_d,
-                    self._nbr, self._nbr_count, self._contacts, *colliders.args,
-                    colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
-                    cfg.contact_relaxation, self._read,
-                )  # fmt: skip
+            for run in range(kernels.MAX_SUBSTEP_RUNS):
+                if partitioned:
+                    result = self._substep_partitioned(
+                        cfg.iterations, contact_from, x, v, self._x_prev, self._x_pred,
+                        self._w, self._dx, self._lam, self._props, self._room,
+                        control.enabled_d, control.attach_d, control.attach_offset_d,
+                        control.handle_d, tether, control.tether_length_d, self._pairs,
+                        self._params, self._blocks, self._nbr, self._nbr_count,
+                        self._contacts, self._x_build, self._v_start, self._spread,
+                        self._spread_starts, self._boxes, *colliders.args,
+                        colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
+                        cfg.contact_relaxation, self._read, self._list_margin, contact,
+                    )  # fmt: skip
+                else:
+                    result = self._substep_colored(
+                        self._num_colors, cfg.iterations, contact_from, x, v, self._x_prev,
+                        self._x_pred, self._w, self._dx, self._lam, self._props, self._room,
+                        control.enabled_d, control.attach_d, control.attach_offset_d,
+                        control.handle_d, tether, control.tether_length_d,
+                        model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
+                        self._nbr, self._nbr_count, self._contacts, self._x_build,
+                        self._v_start, self._spread, self._spread_starts, self._boxes,
+                        self._list_margin, *colliders.args, colliders.num_colliders, alpha,
+                        gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation, self._read, contact,
+                    )  # fmt: skip
+                if result < kernels.LISTS_MISSED:
+                    break
+                if run + 1 == kernels.MAX_SUBSTEP_RUNS:
+                    self._missed()
+                    self._built_for = None  # not valid for what comes next either
+                    break
+                # Undo it and run it again on new lists: where they were built at its start,
+                # the substep itself closed particles in by more than their margin, so the
+                # next ones get a wider one (kernels._redo_margin).
+                margin = cfg.contact_margin
+                if fresh:
+                    margin = self._redo_margin(self._boxes, self._list_margin)
+                    self.stats.widened += 1
+                self._undo_substep(x, v, self._x_prev, self._v_start)
+                self.stats.redos += 1
+                self._build_neighbors(x, control, margin)
+                fresh = True
+            excess = result if partitioned else 0.0
             self._read = (self._read + contact_passes) % 2
 
     def _step_serial(self, x, v, control: Control, tether, contact_from: int, h: float,
@@ -418,39 +449,62 @@ class Solver:
                 self._lam, self._props, self._room, control.enabled_d, control.attach_d,
                 control.attach_offset_d, control.handle_d, tether, control.tether_length_d,
                 self._pairs, self._params, self._blocks, self._nbr, self._nbr_count,
-                self._contacts, self._x_build, self._spread, self._spread_starts,
-                self._boxes, m.rest_d, m.radius_d, m.garment_d, m.excl_offsets_d,
-                m.excl_indices_d, self._bucket_of, self._bucket_start, self._bucket_items,
-                self._bucket_points, self._own_count, self._longest, *colliders.args,
-                colliders.num_colliders, gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation,
-                self._read, cfg.contact_margin, 2.0 * m.max_contact_radius, self._cell,
+                self._contacts, self._x_build, self._v_start, self._spread,
+                self._spread_starts, self._boxes, m.rest_d, m.radius_d, m.garment_d,
+                m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
+                self._bucket_items, self._bucket_points, self._own_count, self._longest,
+                self._list_margin, *colliders.args, colliders.num_colliders, gx, gy, gz, h,
+                1.0 / h, cfg.contact_relaxation, self._read, cfg.contact_margin,
+                2.0 * m.max_contact_radius,
             )  # fmt: skip
-            stopped, valid, builds, longest = (int(a) for a in self._frame_out.to_numpy())
+            stopped, valid, builds, longest, redos, widened, missed = (
+                int(a) for a in self._frame_out.to_numpy())
             self.stats.builds += builds
+            self.stats.redos += redos
+            self.stats.widened += widened
             self.stats.longest_list = max(self.stats.longest_list, longest)
+            for _ in range(missed):
+                self._missed()
             self._built_for = key if valid else None
             if stopped >= cfg.substeps:
                 # each substep's contact passes flipped the count row (see the kernel)
                 self._read = (self._read + cfg.substeps * (cfg.iterations - contact_from)) % 2
                 return
-            # A list outgrew its row: grow the rows (the regular build does) and go on.
+            # A list outgrew its row: grow the rows (the regular build does) and go on,
+            # with the margin that build was for.
             self.stats.regrowths += 1
             self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
-            self._build_neighbors(x, control)
+            self._build_neighbors(x, control, float(self._list_margin.to_numpy()[0]))
             self._built_for = key
             first, lists_state = stopped, 2
 
-    def _build_neighbors(self, x, control: Control) -> None:
-        """Build the neighbour lists; while a list did not fit its row, grow the rows
-        and build again (the kernel counts what each list needed)."""
+    def _missed(self) -> None:
+        """A substep still found its lists invalid for its contact passes after
+        kernels.MAX_SUBSTEP_RUNS runs on ever wider margins: kept (counted in
+        ``stats.missed``, warned about once)."""
+        if self.stats.missed == 0:
+            warnings.warn(
+                "cloth contact: particles closed in by more than the neighbour lists' "
+                f"margin (up to {kernels.MAX_REDO_MARGIN} m) within one substep, so a "
+                "contact may have been missed; raise substeps (Solver.stats.missed counts "
+                "such substeps)", RuntimeWarning, stacklevel=4,
+            )  # fmt: skip
+        self.stats.missed += 1
+
+    def _build_neighbors(self, x, control: Control, margin: float | None = None) -> None:
+        """Build the neighbour lists with ``margin`` m (None: the config's); while a list
+        did not fit its row, grow the rows and build again (the kernel counts what each
+        list needed)."""
         m = self.model
+        if margin is None:
+            margin = self.config.contact_margin
         while True:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
                 self._bucket_items, self._bucket_points, self._own_count, self._nbr,
                 self._nbr_count, self._longest, self._spread, self._spread_starts,
-                self._boxes, self._cell, self.config.contact_margin,
+                self._boxes, self._list_margin, 2.0 * m.max_contact_radius, margin,
             )  # fmt: skip
             longest = int(self._longest.to_numpy()[0])
             self.stats.longest_list = max(self.stats.longest_list, longest)
@@ -533,11 +587,23 @@ class ContactStats:
         regrowths: builds redone because a list was longer than its row (the rows then
             grew: no candidate is ever dropped).
         longest_list: the most partners one particle had.
+        redos: substeps undone and run again because their contact passes read
+            positions the lists were not valid for (moved further than the free substep
+            the check before them predicted).
+        widened: builds for such a substep with a wider margin than the config's: lists
+            built at its start were not valid for it either (it closed particles in by
+            more than the margin itself).
+        missed: substeps kept although their last run (of kernels.MAX_SUBSTEP_RUNS, on
+            ever wider margins) still found its lists invalid, so a contact may have been
+            missed (warned about once); 0 unless particles move centimetres in a substep.
     """
 
     builds: int = 0
     regrowths: int = 0
     longest_list: int = 0
+    redos: int = 0
+    widened: int = 0
+    missed: int = 0
 
 
 def _grown(needed: int) -> int:

@@ -108,6 +108,9 @@ def test_long_range_attachments_bound_the_stretch_of_a_corner_lift(ti_cpu):
     assert tethered < 0.7 * free
 
 
+# The crumple bursts open at metres per second: substeps move particles further than
+# any list margin, and the solver says so (Solver.stats.missed); not what this tests.
+@pytest.mark.filterwarnings("ignore:cloth contact")
 def test_neighbour_lists_grow_instead_of_dropping(ti_cpu):
     # A dense crumple: many partners per particle, more than the initial rows hold.
     rng = np.random.default_rng(0)
@@ -290,34 +293,50 @@ def test_a_fine_sheet_does_not_fall_through_a_coarse_one(ti_cpu):
     assert model_crossings(model, x).count == 0
 
 
-def _corner_yanked_over_a_sheet(margin, frames=24):
-    """Positions after the top one of two stacked sheets was yanked by one corner at 2 m/s
-    across the other (SERIAL schedule, list margin ``margin`` m)."""
+def _corner_yanked_over_a_sheet(margin, schedule, gap=0.03, frames=24):
+    """(positions, ContactStats) after the top one of two stacked sheets (``gap`` m above
+    the other) was yanked by one corner at 2 m/s across it (list margin ``margin`` m)."""
     b = tg.ModelBuilder()
     v0, f0 = grid_cloth(12, 0.3, origin=(-0.15, -0.15, 0.01))
-    v1, f1 = grid_cloth(12, 0.3, origin=(-0.12, -0.12, 0.03))
+    v1, f1 = grid_cloth(12, 0.3, origin=(-0.12, -0.12, 0.01 + gap))
     b.add_cloth(v0, f0)
     b.add_cloth(v1, f1)
     b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
     model = b.finalize()
     state, control = model.state(), model.control()
-    solver = Solver(model, SolverConfig(spring_schedule="serial", contact_margin=margin))
+    solver = Solver(model, SolverConfig(spring_schedule=schedule, contact_margin=margin))
     run(solver, state, control, 6)
     gripper = control.add_gripper(speed=2.0)
     control.grasp(gripper, state, state.positions()[model.garment_slice(1)][0], radius=0.01)
     control.follow(gripper, [(0.0, 0.0, 0.06), (0.3, 0.3, 0.04)])
     run(solver, state, control, frames)
-    return state.positions()
+    return state.positions(), solver.stats
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect (README Benchmarks): the list check "
-                   "bounds motion a free substep ahead, springs and tethers move particles "
-                   "further, so at a small margin the lists miss pairs between builds")
-def test_the_list_margin_changes_the_cost_never_the_result(ti_cpu):
-    # Valid lists hold every pair in reach, and only pairs in contact act (summed in index
-    # order), so the margin must not change a result. Today 6 and 20 mm agree bit for bit
-    # and 1 mm ends up to ~9 mm away.
-    reference = _corner_yanked_over_a_sheet(0.006)
+@pytest.mark.parametrize("schedule", ["serial", "partitioned", "colored"])
+def test_the_list_margin_changes_the_cost_never_the_result(ti_cpu, schedule):
+    # Valid lists hold every pair in reach, only pairs in contact act (summed in index
+    # order), and a substep whose contact passes read positions its lists were not valid
+    # for runs again: the margin must not change a result. Before that rule a 1 mm margin
+    # ended up to ~9 mm away from 6 mm (springs and tethers move particles further within
+    # a substep than the free substep the check before it bounds).
+    runs = {m: _corner_yanked_over_a_sheet(m, schedule) for m in (0.001, 0.006, 0.02)}
+    reference = runs[0.006][0]
+    for margin, (x, stats) in runs.items():
+        np.testing.assert_array_equal(x, reference, err_msg=f"margin {margin}")
+        assert stats.missed == 0
+    small, default, large = (runs[m][1] for m in (0.001, 0.006, 0.02))
+    assert small.redos > 0 and small.widened > 0
+    assert large.builds < default.builds < small.builds
+
+
+def test_sheets_started_inside_each_others_reach_end_the_same_at_any_margin(ti_cpu):
+    # Sheets started 20 mm apart, inside their ~24 mm contact distance, are thrown apart
+    # at several m/s: substeps close particles in by more than a 1 or 6 mm margin within
+    # themselves and run again on wider lists, still the same motion bit for bit.
+    reference, stats = _corner_yanked_over_a_sheet(0.006, "serial", gap=0.02, frames=12)
+    assert stats.widened > 0 and stats.missed == 0
     for margin in (0.001, 0.02):
-        np.testing.assert_array_equal(_corner_yanked_over_a_sheet(margin), reference)
+        x, stats = _corner_yanked_over_a_sheet(margin, "serial", gap=0.02, frames=12)
+        np.testing.assert_array_equal(x, reference, err_msg=f"margin {margin}")
+        assert stats.missed == 0

@@ -22,6 +22,10 @@ def test_margin_runs_share_one_pile_and_report_the_fastest_particle(checkout_env
     # one pile for both: the same particles and settled crossings, the ratio to the first
     assert margin["particles"] == first["particles"] and first["wall_ratio_to_first_run"] == 1
     assert margin["crossings_before"] == first["crossings_before"]
+    # every substep's contact passes had valid lists: the margin changed the cost only
+    assert first["missed_substeps"] == margin["missed_substeps"] == 0
+    assert margin["same_outcomes_as_first_run"]
+    assert margin["crossings_after"] == first["crossings_after"]
     # a retrieval lifts a garment: something moved, at less than the divergence limit
     assert 0.1 < first["max_particle_speed_median"] < 40.0
 
