@@ -28,8 +28,13 @@ LISTS_MISSED = 1e30
 #: then runs on lists of a wider margin (see :func:`_redo_margin`); one still missing a
 #: pair after that is kept (``ContactStats.missed``, warned about).
 MAX_SUBSTEP_RUNS = 4
-#: The hash cell's size over the reach of a query (2 max radius + margin): a little
-#: more, so rounding never adds a row of cells to the scan.
+#: m: the lists hold every pair within its contact distance + margin + LIST_SLACK, and
+#: the validity checks let pairs close in by the margin only, so that float32 rounding
+#: (~1e-7 m) of positions, displacement boxes or cell bounds never decides whether a pair
+#: that comes into contact is listed.
+LIST_SLACK = 1e-5
+#: The hash cell's size over the reach of a query (2 max radius + margin + LIST_SLACK):
+#: a little more, so rounding never adds a row of cells to the scan.
 CELL_SLACK = 1.0 + 1e-4
 
 # Loops over those blocks run as this many tasks of consecutive blocks (see CHUNK): a few
@@ -47,7 +52,7 @@ CHUNK = 512
 def _cell(contact, margin):
     """The hash cell (m) for lists of ``margin`` m: ``contact`` m is twice the largest
     contact radius (see :func:`build_neighbors`)."""
-    return (contact + margin) * CELL_SLACK
+    return (contact + margin + LIST_SLACK) * CELL_SLACK
 
 
 # Static per-particle properties, one vector each (fewer kernel arguments, ~7 us each per
@@ -356,7 +361,7 @@ def _scan_run(
         if _owns(ri, i, q[3], item[0]):
             reach = _pair_distance(ri, q[3])
             d = xi - ti.Vector([q[0], q[1], q[2]])
-            within = reach + margin
+            within = reach + margin + LIST_SLACK
             if d.dot(d) < within * within:
                 if _may_collide(i, item[0], gi, item[1], reach, rest, excl_offsets,
                                 excl_indices):
@@ -416,7 +421,7 @@ def _find_partners(
     ri = radius[i]
     gi = garment[i]
     ci = _cell_of(xi, inv_cell)
-    search = _pair_distance(ri, ri) + margin  # the largest of the pairs i owns
+    search = _pair_distance(ri, ri) + margin + LIST_SLACK  # the largest of the pairs i owns
     span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
     count = 0
     for dz in range(-span, span + 1):
@@ -589,7 +594,8 @@ def _lists_excess(boxes: ti.template(), margin, contact, disp: ti.template()):
     in by at most ``bound``, the diagonal of the box of d_i - d_j. A pair missing from
     the lists was at least max(contact + ``margin``, gap(a, b)) m apart, so it cannot be
     in contact (closer than ``contact`` m, the largest contact distance) while ``bound``
-    <= max(margin, gap - contact): far-apart blocks never force a rebuild. Serial passes
+    <= max(margin, gap - contact) (less LIST_SLACK for rounding): far-apart blocks never
+    force a rebuild. Serial passes
     that stop at the first offending pair (a parallel one would cost a thread wake-up per
     substep); deterministic.
     """
@@ -615,7 +621,7 @@ def _lists_excess(boxes: ti.template(), margin, contact, disp: ti.template()):
                     if bound > margin:
                         gap = _box_gap(boxes[BUILD_LO, a], boxes[BUILD_HI, a],
                                        boxes[BUILD_LO, b], boxes[BUILD_HI, b])
-                        excess = bound - ti.max(margin, gap - contact)
+                        excess = bound - ti.max(margin, gap - contact - LIST_SLACK)
                         if excess > 0.0:
                             found = excess
                             break

@@ -5,6 +5,7 @@ import pytest
 from physics_helpers import grid_cloth, run
 
 import taichi_garment as tg
+from taichi_garment import kernels
 from taichi_garment.colliders import Collider, Plane
 from taichi_garment.diagnostics import count_crossings, mesh_edges, model_crossings
 from taichi_garment.garments import GarmentCategory, make_garment, material_for
@@ -129,15 +130,15 @@ def test_neighbour_lists_grow_instead_of_dropping(ti_cpu):
 
 def _brute_force_partners(model, x, margin):
     """Every listed pair by the rule itself: enabled particles closer than
-    2 max(r_i, r_j) + margin, of different garments or, in one garment, neither joined by a
-    spring nor closer than that contact distance at rest."""
+    2 max(r_i, r_j) + margin (+ kernels.LIST_SLACK), of different garments or, in one
+    garment, neither joined by a spring nor closer than that contact distance at rest."""
     d = model.data
     r, g, rest = d.contact_radius, d.particle_garment, d.rest_positions
     reach = 2.0 * np.maximum(r[:, None], r[None, :])
     dist = np.linalg.norm(x[:, None] - x[None, :], axis=2)
     rest_dist = np.linalg.norm(rest[:, None] - rest[None, :], axis=2)
     same = g[:, None] == g[None, :]
-    ok = (dist < reach + margin) & ~(same & (rest_dist < reach))
+    ok = (dist < reach + margin + kernels.LIST_SLACK) & ~(same & (rest_dist < reach))
     np.fill_diagonal(ok, False)
     off, idx = d.contact_exclusion_offsets, d.contact_exclusion_indices
     for i in range(len(x)):
