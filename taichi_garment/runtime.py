@@ -83,6 +83,12 @@ def init(
         default_ip=ti.i32,
         # The solver unrolls its colour loop (one parallel pass per colour) on purpose.
         unrolling_limit=0,
+        # IEEE order of float operations: with fast math LLVM reassociates a contact sum
+        # over a neighbour list (several accumulators), so the order of the pairs in
+        # contact depended on the non-contact pairs between them, and the list margin
+        # changed results (washer pile, 1e-7 m after one frame). No cost measured (the
+        # 5-sheet drop: 13.2 / 14.0 s against 15.0 / 15.8 s with fast math).
+        fast_math=False,
         kernel_profiler=bool(kernel_profiler),
     )
     if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
