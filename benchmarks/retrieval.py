@@ -22,13 +22,15 @@ With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) or
 ``--contact-margins`` (``SolverConfig.contact_margin``, m) each scene runs the same pile
 (built once, at the scene's solver settings) and attempts under each, and reports each
 one's median wall time as a ratio to the first's (PARTITIONED and SERIAL give the same
-results, and so does any margin while no substep misses a contact: the same outcomes).
+results, and so does any margin while no substep misses a contact: the same end states,
+bit for bit, which each run reports as a digest per attempt).
 Progress goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import statistics
 import sys
@@ -133,6 +135,9 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             missed_substeps=solver.stats.missed - missed0,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
             max_particle_speed=peak[0],
+            # the end state bit for bit (positions and velocities), to compare runs by
+            final_state=hashlib.sha1(pile.positions().tobytes()
+                                     + pile.state.velocities().tobytes()).hexdigest()[:16],
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
             f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, "
@@ -168,7 +173,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         longest_neighbor_list=solver.stats.longest_list,
         crossings_before=before.count, crossings_between_garments_before=before.between_garments,
         crossings_after=[r["crossings_after"] for r in rows],
-        outcomes=[r["outcome"] for r in rows], kernel_time_share=shares, kernel_ms=costs,
+        outcomes=[r["outcome"] for r in rows], final_states=[r["final_state"] for r in rows],
+        kernel_time_share=shares, kernel_ms=costs,
     )  # fmt: skip
 
 
@@ -227,14 +233,16 @@ def main(argv=None) -> int:
         for r in runs:
             r["wall_ratio_to_first_run"] = r["wall_s_median"] / runs[0]["wall_s_median"]
             r["same_outcomes_as_first_run"] = r["outcomes"] == runs[0]["outcomes"]
+            r["same_final_states_as_first_run"] = r["final_states"] == runs[0]["final_states"]
         results += runs
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
     for r in results:
+        same = "the same" if r["same_final_states_as_first_run"] else "other"
         print(f"{r['scene']:7s} seed {r['seed']} ({r['schedule']}, margin "
               f"{r['contact_margin'] * 1e3:.1f} mm, "
-              f"{r['wall_ratio_to_first_run']:.2f}x the first run's wall"
+              f"{r['wall_ratio_to_first_run']:.2f}x the first run's wall, {same} end states"
               f"{'' if r['same_outcomes_as_first_run'] else ', other outcomes'}): "
               f"{r['particles']} particles, "
               f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
