@@ -4,7 +4,7 @@
     python benchmarks/retrieval.py --scenes washer --attempts 5 --json
     python benchmarks/retrieval.py --profile             # + share of time per kernel group
     python benchmarks/retrieval.py --resolution-scale 2 --schedules partitioned serial
-    python benchmarks/retrieval.py --scenes washer --contact-margins 0.006 0.003
+    python benchmarks/retrieval.py --scenes washer --contact-margins 0.003 --ieee-math
 
 Per scene (scene defaults: garment count, resolution, solver): the pile of ``--seed`` is
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
@@ -22,8 +22,10 @@ With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) or
 ``--contact-margins`` (``SolverConfig.contact_margin``, m) each scene runs the same pile
 (built once, at the scene's solver settings) and attempts under each, and reports each
 one's median wall time as a ratio to the first's (PARTITIONED and SERIAL give the same
-results, and so does any margin while no substep misses a contact: the same end states,
-bit for bit, which each run reports as a digest per attempt).
+results; so does any margin under ``--ieee-math``, while no substep misses a contact: the
+same end states, bit for bit, which each run reports as a digest per attempt. With fast
+math, Taichi's default, LLVM may reorder a particle's contact sum by the other pairs in
+its list, so another margin ends elsewhere: see ``taichi_garment.init``).
 Progress goes to stderr.
 """
 
@@ -198,6 +200,9 @@ def main(argv=None) -> int:
     p.add_argument("--contact-margins", nargs="+", type=float, default=None,
                    help="SolverConfig.contact_margin values (m) to run the same pile and "
                         "attempts under, after the schedules (default: the scene's)")
+    p.add_argument("--ieee-math", action="store_true",
+                   help="Taichi without fast math (tg.init(fast_math=False)): float sums in "
+                        "program order, so margin runs end in the same states bit for bit")
     p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
     args = p.parse_args(argv)
     if args.attempts < 1 or args.seed < 0:
@@ -212,7 +217,7 @@ def main(argv=None) -> int:
             p.error(f"--contact-margins {margin}: {e}")
     import taichi_garment as tg
 
-    tg.init(args.arch, kernel_profiler=args.profile)
+    tg.init(args.arch, kernel_profiler=args.profile, fast_math=not args.ieee_math)
 
     def log(msg):
         print(msg, file=sys.stderr, flush=True)

@@ -51,6 +51,7 @@ def init(
     offline_cache: bool = True,
     log_level: str = "warn",
     kernel_profiler: bool = False,
+    fast_math: bool = True,
 ) -> Arch:
     """Initialise (or re-initialise) the Taichi runtime and return the arch in use.
 
@@ -65,6 +66,13 @@ def init(
         offline_cache: keep compiled kernels on disk so later processes start fast.
         log_level: Taichi log level.
         kernel_profiler: Taichi's kernel profiler (``ti.profiler``), for benchmarks.
+        fast_math: Taichi's fast math. With it LLVM may sum a particle's contacts with
+            several accumulators, so the order of the pairs in contact depends on the
+            other pairs between them in its neighbour list, and another list margin can
+            change a result at the rounding level (1e-7 m after one frame of the washer
+            pile; chaotic motion makes that another end state). False keeps IEEE order:
+            the margin then changes the cost only, bit for bit (the same 334 frames of a
+            washer retrieval at 3 and 6 mm), at no measured cost.
 
     Re-initialising invalidates every Model, State and Control built before.
     """
@@ -83,12 +91,7 @@ def init(
         default_ip=ti.i32,
         # The solver unrolls its colour loop (one parallel pass per colour) on purpose.
         unrolling_limit=0,
-        # IEEE order of float operations: with fast math LLVM reassociates a contact sum
-        # over a neighbour list (several accumulators), so the order of the pairs in
-        # contact depended on the non-contact pairs between them, and the list margin
-        # changed results (washer pile, 1e-7 m after one frame). No cost measured (the
-        # 5-sheet drop: 13.2 / 14.0 s against 15.0 / 15.8 s with fast math).
-        fast_math=False,
+        fast_math=bool(fast_math),
         kernel_profiler=bool(kernel_profiler),
     )
     if num_threads is None and os.environ.get("TAICHI_GARMENT_THREADS"):
