@@ -537,20 +537,20 @@ def build_neighbors(
     contact: ti.f32,
     margin: ti.f32,
 ):
-    """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j
-    that may collide with it and lies within 2 max(r_i, r_j) + ``margin`` m, in rows of
-    ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K the
-    lists are incomplete and the solver builds again with longer rows. Records x_build =
+    """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j that
+    may collide with it and lies within 2 max(r_i, r_j) + ``margin`` (+ LIST_SLACK) m, in
+    rows of ``nbr`` (N, K); ``longest`` (1,) gets the longest list found: if it exceeds K
+    the lists are incomplete and the solver builds again with longer rows. Records x_build =
     x (N,3) m, the margin in ``list_margin`` (1,) m and the boxes of enabled positions per
     block of particles (see ``spread`` at the top of this module) in ``boxes`` (6, B) for
     the validity checks of :func:`lists_excess` and :func:`substep_partitioned`.
 
     Enabled particles are sorted by bucket (``bucket_start`` (B+2,), B a power of two >=
     ROW_BUCKETS) into ``bucket_items`` (index, garment) and ``bucket_points`` (position m,
-    radius m); a hash cell of ``contact`` (twice the largest radius) + ``margin`` m keeps
-    each scan to 3 x 3 rows. Each pair is found once, by the particle that owns it
-    (:func:`_owns`), which searches only as far as its own radius needs: a fine garment's
-    particles no longer scan the sphere a coarse garment's contact distance needs.
+    radius m); a hash cell of ``contact`` (twice the largest radius) + ``margin`` m (see
+    :func:`_cell`) keeps each scan to 3 x 3 rows. Each pair is found once, by the particle
+    that owns it (:func:`_owns`), which searches only as far as its own radius needs: a fine
+    garment's particles no longer scan the sphere a coarse garment's contact distance needs.
     ``own_count`` (N,) keeps how many each found; a second pass adds the owner to each
     partner's row (atomic slots, in any order). Rows are then sorted by index, so they do
     not depend on the order candidates were visited or added in: deterministic.
@@ -583,6 +583,22 @@ def _box_gap(lo_a, hi_a, lo_b, hi_b):
 
 
 @ti.func
+def _displacement_spread(boxes: ti.template(), disp: ti.template()):
+    """Diagonal (m) of the box of every block's displacement box in row ``disp`` (DISP_LO
+    or SEEN_LO): how far any two particles may have closed in; 0 with no particle."""
+    lo = vec3(1e30)
+    hi = vec3(-1e30)
+    ti.loop_config(serialize=True)
+    for a in range(boxes.shape[1]):
+        lo = ti.min(lo, boxes[disp, a])
+        hi = ti.max(hi, boxes[disp + 1, a])
+    spread = 0.0
+    if lo[0] <= hi[0]:
+        spread = (hi - lo).norm()
+    return spread
+
+
+@ti.func
 def _lists_excess(boxes: ti.template(), margin, contact, disp: ti.template()):
     """Whether the neighbour lists may miss a contact: the excess (m) of the first pair of
     blocks found that may, else a value <= 0. ``disp``: the row of the boxes of
@@ -595,22 +611,13 @@ def _lists_excess(boxes: ti.template(), margin, contact, disp: ti.template()):
     the lists was at least max(contact + ``margin``, gap(a, b)) m apart, so it cannot be
     in contact (closer than ``contact`` m, the largest contact distance) while ``bound``
     <= max(margin, gap - contact) (less LIST_SLACK for rounding): far-apart blocks never
-    force a rebuild. Serial passes
-    that stop at the first offending pair (a parallel one would cost a thread wake-up per
-    substep); deterministic.
+    force a rebuild. Serial passes that stop at the first offending pair (a parallel one
+    would cost a thread wake-up per substep); deterministic.
     """
     nb = boxes.shape[1]
-    lo = vec3(1e30)
-    hi = vec3(-1e30)
-    ti.loop_config(serialize=True)
-    for a in range(nb):
-        lo = ti.min(lo, boxes[disp, a])
-        hi = ti.max(hi, boxes[disp + 1, a])
     # The box of all displacements bounds every pair: within the margin (a settled
     # scene), the pairs need no look.
-    found = -margin
-    if lo[0] <= hi[0]:
-        found = ti.min(0.0, (hi - lo).norm() - margin)
+    found = ti.min(0.0, _displacement_spread(boxes, disp) - margin)
     ti.loop_config(serialize=True)
     for a in range(nb):
         if found == 0.0 and boxes[disp, a][0] <= boxes[disp + 1, a][0]:
@@ -680,15 +687,7 @@ def _redo_margin(boxes: ti.template(), margin):
     the spread of those displacements (SEEN boxes: a bound on how far any two particles
     closed in) with a quarter to spare, at least twice ``margin``, at most
     MAX_REDO_MARGIN."""
-    lo = vec3(1e30)
-    hi = vec3(-1e30)
-    ti.loop_config(serialize=True)
-    for a in range(boxes.shape[1]):
-        lo = ti.min(lo, boxes[SEEN_LO, a])
-        hi = ti.max(hi, boxes[SEEN_HI, a])
-    spread = 0.0
-    if lo[0] <= hi[0]:
-        spread = (hi - lo).norm()
+    spread = _displacement_spread(boxes, SEEN_LO)
     return ti.min(MAX_REDO_MARGIN, ti.max(2.0 * margin, 1.25 * spread))
 
 
@@ -1101,12 +1100,19 @@ def substep_partitioned(
     return result
 
 
-@ti.kernel
-def undo_substep(x: Vec3Arr, v: Vec3Arr, x_prev: Vec3Arr, v_start: Vec3Arr):
+@ti.func
+def _undo_substep(x: ti.template(), v: ti.template(), x_prev: ti.template(),
+                  v_start: ti.template()):
     """Back to the start of the last substep: x = x_prev, v = v_start (N,) m, m/s."""
-    for i in x:
+    for i in range(x.shape[0]):
         x[i] = x_prev[i]
         v[i] = v_start[i]
+
+
+@ti.kernel
+def undo_substep(x: Vec3Arr, v: Vec3Arr, x_prev: Vec3Arr, v_start: Vec3Arr):
+    """:func:`_undo_substep`."""
+    _undo_substep(x, v, x_prev, v_start)
 
 
 @ti.kernel
@@ -1181,13 +1187,13 @@ def step_frame_serial(
     built. ``read`` is the contact-count row of the frame's first substep (it alternates
     per contact pass). Lists are built with ``margin`` m, or a wider one for a substep
     run again (see :func:`_redo_margin`); ``list_margin`` (1,) m holds the margin of the
-    lists held. ``frame_out`` (6,) gets the substep it stopped at (``substeps``: done;
+    lists held. ``frame_out`` (7,) gets the substep it stopped at (``substeps``: done;
     less: a build found a list longer than the rows of ``nbr``, so the lists are invalid:
     grow the rows, build with ``list_margin`` and call again from there with state 2), the
     state of the lists after it (0 or 1), the builds that fitted, the longest list built,
     the substeps run again (see LISTS_MISSED), the builds of a wider margin for them and
     the substeps kept although their last run still found its lists invalid (after
-    MAX_SUBSTEP_RUNS runs): (7,) in all.
+    MAX_SUBSTEP_RUNS runs).
     """
     gravity = vec3(gx, gy, gz)
     with_lists = ti.static(contact_from < iterations)
@@ -1241,16 +1247,15 @@ def step_frame_serial(
                     if fresh:
                         build_margin = _redo_margin(boxes, lists_margin)
                         widened += 1
-                    for i in range(x.shape[0]):
-                        x[i] = x_prev[i]
-                        v[i] = v_start[i]
+                    _undo_substep(x, v, x_prev, v_start)
                     redos += 1
                     valid = False
                     again = True
                 else:
                     missed += 1
                     valid = False  # not valid for what comes next either
-            excess = _lists_excess(boxes, lists_margin, contact, DISP_LO)
+            else:  # the substep stands: the check for the next one
+                excess = _lists_excess(boxes, lists_margin, contact, DISP_LO)
         if not again:
             sub += 1
             runs = 0

@@ -20,8 +20,10 @@ checks the positions its contact passes actually read, and a substep whose lists
 valid for them is undone, the lists built and the substep run again
 (``ContactStats.redos``; where lists built at its start were not valid either, with a
 wider margin): the contact passes see every pair in reach, so the margin changes the
-cost, never a result. A grasp adds long-range attachments (tethers to the grasped
-particles at their rest geodesic distance), which bound the stretch of a lifted garment.
+cost, not the physics (not a bit of the result under ``init(fast_math=False)``; with
+fast math LLVM may reorder a contact sum by the list's other pairs). A grasp adds
+long-range attachments (tethers to the grasped particles at their rest geodesic
+distance), which bound the stretch of a lifted garment.
 """
 
 from __future__ import annotations
