@@ -127,7 +127,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         wall = time.perf_counter() - start
         env.on_frame = None
         frames = max(1, round(out.sim_time / FRAME_DT))
-        after = model_crossings(model, pile.positions(), pile.control.garment_enabled)
+        x_end = pile.positions()
+        after = model_crossings(model, x_end, pile.control.garment_enabled)
         builds = solver.neighbor_builds - builds0
         rows.append(dict(
             wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
@@ -138,7 +139,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
             max_particle_speed=peak[0],
             # the end state bit for bit (positions and velocities), to compare runs by
-            final_state=hashlib.sha1(pile.positions().tobytes()
+            final_state=hashlib.sha1(x_end.tobytes()
                                      + pile.state.velocities().tobytes()).hexdigest()[:16],
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
