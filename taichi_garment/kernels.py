@@ -166,7 +166,8 @@ def _project_spring(
 @ti.func
 def _gather_contact(
     i, x: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(), read,
+    nbr: ti.template(), nbr_count: ti.template(), hits: ti.template(),
+    contacts: ti.template(), read,
 ):
     """Sum of contact corrections (m) on particle i from its neighbour list (Jacobi), and
     the number of contacts; a pair's contact distance is :func:`_pair_distance`, its
@@ -184,15 +185,27 @@ def _gather_contact(
     if wi > 0.0:
         # Hoisted loads: ndarrays may alias, so the compiler would reload them per neighbour.
         xi = x[i]
-        step_i = xi - x_prev[i]
         pi = props[i]
         ri = pi[PROP_RADIUS]
+        # Two loops: the partners in reach first, into row i of ``hits`` (N, K), then the
+        # contact of each. In one loop LLVM computed the whole contact (square roots,
+        # divisions, five more loads) for every listed partner and kept it only where in
+        # reach: ~1 % of a settled pile's listed pairs are, and the pass took 3x as long.
+        found = 0
         for k in range(nbr_count[i]):
             j = nbr[i, k]
             d = xi - x[j]
-            dist2 = d.dot(d)
             rest = _pair_distance(ri, props[j][PROP_RADIUS])
-            if dist2 < rest * rest and dist2 > 1e-18:
+            if d.dot(d) < rest * rest:
+                hits[i, found] = j
+                found += 1
+        step_i = xi - x_prev[i]
+        for k in range(found):
+            j = hits[i, k]
+            d = xi - x[j]
+            dist2 = d.dot(d)
+            if dist2 > 1e-18:
+                rest = _pair_distance(ri, props[j][PROP_RADIUS])
                 dist = ti.sqrt(dist2)
                 n = d * (1.0 / dist)
                 pen = rest - dist
@@ -795,8 +808,8 @@ def _finish_particle(
 @ti.func
 def _contact_pass(
     x: ti.template(), x_prev: ti.template(), w: ti.template(), dx: ti.template(),
-    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(),
-    read, relaxation,
+    props: ti.template(), nbr: ti.template(), nbr_count: ti.template(), hits: ti.template(),
+    contacts: ti.template(), read, relaxation,
 ):
     """Pair-averaged Jacobi cloth contact: dx (N,) m, applied at the start of the next phase.
 
@@ -804,7 +817,8 @@ def _contact_pass(
     pass writes its own to the other row. Counting first would take another pass over
     every neighbour list, and a barrier, per contact pass."""
     for i in x:
-        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count, contacts, read)
+        corr, count = _gather_contact(i, x, x_prev, w, props, nbr, nbr_count, hits, contacts,
+                                      read)
         dx[i] = corr * relaxation
         contacts[1 - read, i] = count
 
@@ -834,6 +848,7 @@ def substep_colored(
     color_offsets: IArr,
     nbr: IArr2,
     nbr_count: IArr,
+    hits: IArr2,
     contacts: IArr2,
     x_build: Vec3Arr,
     v_start: Vec3Arr,
@@ -892,7 +907,7 @@ def substep_colored(
             for b in range(boxes.shape[1]):
                 _add_seen(b, it > contact_from, x, x_build, enabled, spread, spread_starts,
                           boxes)
-            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, contacts,
+            _contact_pass(x, x_prev, w, dx, props, nbr, nbr_count, hits, contacts,
                           (read + it - contact_from) % 2, relaxation)
     for i in x:
         _finish_particle(i, contact_from < iterations, dx[i], x, v, x_prev, x_pred, w, props,
@@ -929,12 +944,14 @@ def _add_seen(
 @ti.func
 def _contact_correction(
     i, x_seen: ti.template(), x_prev: ti.template(), w: ti.template(), props: ti.template(),
-    nbr: ti.template(), nbr_count: ti.template(), contacts: ti.template(), read, relaxation,
+    nbr: ti.template(), nbr_count: ti.template(), hits: ti.template(),
+    contacts: ti.template(), read, relaxation,
 ):
     """Pair-averaged Jacobi contact correction (m) of particle i against positions
     ``x_seen``, its count of contacts written to ``contacts[1 - read, i]`` (see
     :func:`_contact_pass`)."""
-    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count, contacts, read)
+    corr, count = _gather_contact(i, x_seen, x_prev, w, props, nbr, nbr_count, hits, contacts,
+                                  read)
     contacts[1 - read, i] = count
     return corr * relaxation
 
@@ -947,7 +964,7 @@ def _substep_blocks(
     room: ti.template(), enabled: ti.template(), attach: ti.template(),
     attach_offset: ti.template(), handles: ti.template(), tether: ti.template(),
     tether_length: ti.template(), pairs: ti.template(), params: ti.template(),
-    blocks: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
+    blocks: ti.template(), nbr: ti.template(), nbr_count: ti.template(), hits: ti.template(),
     contacts: ti.template(), x_build: ti.template(), v_start: ti.template(),
     spread: ti.template(), spread_starts: ti.template(), boxes: ti.template(),
     ops: ti.template(), prim_i: ti.template(), prim_f: ti.template(), grid: ti.template(),
@@ -974,7 +991,7 @@ def _substep_blocks(
                              handles, alpha, inv_h, gravity, h)
                 elif ti.static(it - 1 >= contact_from):
                     x[i] = x[i] + _contact_correction(
-                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, hits, contacts,
                         (read + it - 1 - contact_from) % 2, relaxation)
             for s in range(blocks[b][1], blocks[b + 1][1]):
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
@@ -1006,7 +1023,7 @@ def _substep_blocks(
                 corr = vec3(0.0)
                 if ti.static(contact_from < iterations):
                     corr = _contact_correction(
-                        i, x_seen, x_prev, w, props, nbr, nbr_count, contacts,
+                        i, x_seen, x_prev, w, props, nbr, nbr_count, hits, contacts,
                         (read + iterations - 1 - contact_from) % 2, relaxation)
                 _finish_particle(i, contact_from < iterations, corr, x, v, x_prev, x_pred,
                                  w, props, room, ops, prim_i, prim_f, grid, coll_i, coll_f,
@@ -1041,6 +1058,7 @@ def substep_partitioned(
     blocks: IVec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
+    hits: IArr2,
     contacts: IArr2,
     x_build: Vec3Arr,
     v_start: Vec3Arr,
@@ -1087,7 +1105,7 @@ def substep_partitioned(
     """
     _substep_blocks(CHUNK, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam, props,
                     room, enabled, attach, attach_offset, handles, tether, tether_length, pairs,
-                    params, blocks, nbr, nbr_count, contacts, x_build, v_start, spread,
+                    params, blocks, nbr, nbr_count, hits, contacts, x_build, v_start, spread,
                     spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
                     num_colliders, alpha, vec3(gx, gy, gz), h, inv_h, relaxation, read)
     result = 0.0
@@ -1143,6 +1161,7 @@ def step_frame_serial(
     blocks: IVec2Arr,
     nbr: IArr2,
     nbr_count: IArr,
+    hits: IArr2,
     contacts: IArr2,
     x_build: Vec3Arr,
     v_start: Vec3Arr,
@@ -1234,7 +1253,7 @@ def step_frame_serial(
         alpha = ti.cast(sub + 1, ti.f32) / ti.cast(substeps, ti.f32)
         _substep_blocks(1, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam,
                         props, room, enabled, attach, attach_offset, handles, tether, tether_length,
-                        pairs, params, blocks, nbr, nbr_count, contacts, x_build, v_start,
+                        pairs, params, blocks, nbr, nbr_count, hits, contacts, x_build, v_start,
                         spread, spread_starts, boxes, ops, prim_i, prim_f, grid, coll_i, coll_f,
                         num_colliders, alpha, gravity, h, inv_h, relaxation,
                         (read + sub * passes) % 2)

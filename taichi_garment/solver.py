@@ -256,6 +256,8 @@ class Solver:
         self._bucket_items = ti.ndarray(ti.math.ivec2, shape=n)
         self._bucket_points = ti.ndarray(ti.math.vec4, shape=n)
         self._nbr = ti.ndarray(ti.i32, shape=(n, INITIAL_NEIGHBOR_CAPACITY))
+        # Each contact pass's partners in reach, row by row (see kernels._gather_contact).
+        self._hits = ti.ndarray(ti.i32, shape=self._nbr.shape)
         self._nbr_count = ti.ndarray(ti.i32, shape=n)
         # Each particle's contact count in the last contact pass (row ``_read``) and the
         # pass now running (the other row), see kernels._gather_contact; they belong to
@@ -398,7 +400,7 @@ class Solver:
                         control.enabled_d, control.attach_d, control.attach_offset_d,
                         control.handle_d, tether, control.tether_length_d, self._pairs,
                         self._params, self._blocks, self._nbr, self._nbr_count,
-                        self._contacts, self._x_build, self._v_start, self._spread,
+                        self._hits, self._contacts, self._x_build, self._v_start, self._spread,
                         self._spread_starts, self._boxes, *colliders.args,
                         colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
                         cfg.contact_relaxation, self._read, self._list_margin, contact,
@@ -410,10 +412,11 @@ class Solver:
                         control.enabled_d, control.attach_d, control.attach_offset_d,
                         control.handle_d, tether, control.tether_length_d,
                         model.spring_pairs_d, model.spring_params_d, model.color_offsets_d,
-                        self._nbr, self._nbr_count, self._contacts, self._x_build,
-                        self._v_start, self._spread, self._spread_starts, self._boxes,
-                        self._list_margin, *colliders.args, colliders.num_colliders, alpha,
-                        gx, gy, gz, h, 1.0 / h, cfg.contact_relaxation, self._read, contact,
+                        self._nbr, self._nbr_count, self._hits, self._contacts,
+                        self._x_build, self._v_start, self._spread, self._spread_starts,
+                        self._boxes, self._list_margin, *colliders.args,
+                        colliders.num_colliders, alpha, gx, gy, gz, h, 1.0 / h,
+                        cfg.contact_relaxation, self._read, contact,
                     )  # fmt: skip
                 if result < kernels.LISTS_MISSED:
                     break
@@ -451,7 +454,7 @@ class Solver:
                 self._lam, self._props, self._room, control.enabled_d, control.attach_d,
                 control.attach_offset_d, control.handle_d, tether, control.tether_length_d,
                 self._pairs, self._params, self._blocks, self._nbr, self._nbr_count,
-                self._contacts, self._x_build, self._v_start, self._spread,
+                self._hits, self._contacts, self._x_build, self._v_start, self._spread,
                 self._spread_starts, self._boxes, m.rest_d, m.radius_d, m.garment_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
                 self._bucket_items, self._bucket_points, self._own_count, self._longest,
@@ -475,7 +478,7 @@ class Solver:
             # A list outgrew its row: grow the rows (the regular build does) and go on,
             # with the margin that build was for.
             self.stats.regrowths += 1
-            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
+            self._grow_lists(longest)
             self._build_neighbors(x, control, float(self._list_margin.to_numpy()[0]))
             self._built_for = key
             first, lists_state = stopped, 2
@@ -512,9 +515,16 @@ class Solver:
             self.stats.longest_list = max(self.stats.longest_list, longest)
             if longest <= self._nbr.shape[1]:
                 break
-            self._nbr = ti.ndarray(ti.i32, shape=(m.num_particles, _grown(longest)))
+            self._grow_lists(longest)
             self.stats.regrowths += 1
         self.stats.builds += 1
+
+    def _grow_lists(self, longest: int) -> None:
+        """Rows of the neighbour lists (and of the contact passes' partners) for
+        ``longest`` partners and more (see :func:`_grown`)."""
+        shape = (self.model.num_particles, _grown(longest))
+        self._nbr = ti.ndarray(ti.i32, shape=shape)
+        self._hits = ti.ndarray(ti.i32, shape=shape)
 
     def _check_divergence(self, state: State, control: Control) -> None:
         self._measure_particles(
