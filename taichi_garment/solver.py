@@ -165,7 +165,13 @@ class SolverConfig:
     """Solver settings.
 
     Attributes:
-        substeps: substeps per ``step`` call (frame).
+        substeps: substeps per ``step`` call (frame), at least.
+        max_substeps: the most substeps a frame may take (None: always ``substeps``).
+            Where garments move fast, a frame takes as many as keep every particle's
+            travel in one substep within ``substep_travel`` of its garment's typical
+            (median) contact distance, from the garments' top speeds at the frame's start.
+        substep_travel: the largest travel per substep, as a fraction of the contact
+            distance (see ``max_substeps``).
         iterations: constraint iterations per substep.
         cloth_contact: cloth-cloth and self contact on/off (collider contact is always on).
         contact_iterations: how many of the last iterations of a substep end with a
@@ -188,6 +194,16 @@ class SolverConfig:
     # 59-73 % of a retrieval's kernel time, and 20 x 1 or 10 x 2 let garments pass
     # through each other under a pull (README "Benchmarks").
     substeps: int = 40
+    # A scarf dropped 0.6 m into the washer's drum (3.1 m/s at impact, 7.3 mm contact
+    # distance) crossed itself with 107-182 edges at 40 substeps a frame (travel 0.18 of
+    # the contact distance per substep), 17-39 at 60 (0.12), none at 80 (0.09); a glove
+    # 31-32 at 40, 0-8 at 80. One Jacobi contact pass stops only part of an approach, so
+    # what a layer must not outrun in a substep is a fraction of the contact distance.
+    # Off by default: a retrieval gained no crossings from it (16 against 15 after one,
+    # from a pile of 14) for 15 % more time, and more substeps mean more friction passes,
+    # so outcomes shift; the scenes take it for their drops (SettleConfig.max_substeps).
+    max_substeps: int | None = None
+    substep_travel: float = 0.08
     iterations: int = 1
     cloth_contact: bool = True
     contact_iterations: int | None = None
@@ -206,6 +222,12 @@ class SolverConfig:
             raise ValueError(f"spring_schedule must be one of {valid}") from None
         if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 200):
             raise ValueError("substeps must be an int in [1, 200]")
+        if self.max_substeps is not None and not (
+            isinstance(self.max_substeps, int) and self.substeps <= self.max_substeps <= 1000
+        ):
+            raise ValueError("max_substeps must be None or an int in [substeps, 1000]")
+        if not 0 < self.substep_travel <= 1:
+            raise ValueError("substep_travel must be in (0, 1]")
         if not (isinstance(self.iterations, int) and 1 <= self.iterations <= 50):
             raise ValueError("iterations must be an int in [1, 50]")
         if self.contact_iterations is not None and not (
@@ -277,6 +299,16 @@ class Solver:
         self._list_margin = ti.ndarray(ti.f32, shape=1)
         self._list_margin.fill(self.config.contact_margin)
         self.stats = ContactStats()
+        # m: each garment's typical (median) self-contact distance, what its particles may
+        # travel a fraction of per substep (SolverConfig.max_substeps). Not the smallest:
+        # a few fine particles at a seam or a strap would set the pace for a whole garment
+        # (a onesie falling over took more substeps, for none of its layers' sake).
+        radius = model.radius_d.to_numpy()[:n].astype(np.float64)
+        self._garment_contact = np.array([
+            2.0 * np.median(radius[model.garment_slice(g)]) for g in range(model.num_garments)
+        ])  # fmt: skip
+        self.substep_count = 0
+        """Substeps run since the Solver was made (each frame at least ``substeps``)."""
         self._built_for = None
         self._substep_partitioned = _Launcher(kernels.substep_partitioned)
         self._substep_colored = _Launcher(kernels.substep_colored)
@@ -340,7 +372,9 @@ class Solver:
         if control.grippers:  # else no particle is attached: the kernels never read them
             control.handle_d.from_numpy(handles)
         x, v = state_out.x, state_out.v
-        h = dt / cfg.substeps
+        substeps = self._frame_substeps(state_out, control, handles, dt)
+        self.substep_count += substeps
+        h = dt / substeps
         colliders = model.colliders
         # Lists stay valid while no two particles near each other can have closed in by
         # more than the margin by the next substep's contact passes (checked on where a
@@ -360,13 +394,34 @@ class Solver:
             self._read, self._counts_of = 0, id(state_out)
         step_frame = (self._step_serial if self.schedule is SpringSchedule.SERIAL
                       else self._step_substeps)
-        step_frame(x, v, control, tether, contact_from, h, key)
+        step_frame(x, v, control, tether, contact_from, substeps, h, key)
         self.step_count += 1
         if cfg.check_divergence:
             self._check_divergence(state_out, control)
 
-    def _step_substeps(self, x, v, control: Control, tether, contact_from: int, h: float,
-                       key) -> None:
+    def _frame_substeps(self, state: State, control: Control, handles: np.ndarray,
+                        dt: float) -> int:
+        """Substeps for the next frame of ``dt`` s (see SolverConfig.max_substeps): from
+        each garment's top speed now, plus what gravity adds in the frame, and the
+        grippers' speeds in it. A function of the state, so replays stay identical."""
+        cfg = self.config
+        if (cfg.max_substeps is None or cfg.max_substeps == cfg.substeps
+                or self.model.num_garments == 0):
+            return cfg.substeps
+        self._measure_particles(state.x, state.v, self.model.garment_d, control.enabled_d,
+                                self._measure)
+        speed = self._measure.to_numpy()[:, 0].astype(np.float64)
+        if control.grippers:
+            speed = np.maximum(speed, float(np.linalg.norm(handles[1] - handles[0], axis=-1)
+                                            .max()) / dt)
+        speed = speed + float(np.linalg.norm(self.model.gravity)) * dt
+        if not np.all(np.isfinite(speed)):
+            return cfg.max_substeps  # the divergence check after the frame reports it
+        needed = speed * dt / (cfg.substep_travel * self._garment_contact)
+        return int(min(cfg.max_substeps, max(cfg.substeps, math.ceil(needed.max()))))
+
+    def _step_substeps(self, x, v, control: Control, tether, contact_from: int,
+                       substeps: int, h: float, key) -> None:
         """One frame of the PARTITIONED or COLORED schedule: a launch per substep, with the
         neighbour-list checks and builds between them, and each substep whose contact
         passes read positions its lists were not valid for undone and run again."""
@@ -377,7 +432,7 @@ class Solver:
         contact = 2.0 * model.max_contact_radius
         contact_passes = cfg.iterations - contact_from
         excess = 0.0
-        for sub in range(cfg.substeps):
+        for sub in range(substeps):
             fresh = False  # lists built at this substep's start
             if cfg.cloth_contact:
                 if self._built_for == key and (sub == 0 or not partitioned):
@@ -391,7 +446,7 @@ class Solver:
                 if self._built_for != key or excess > 0.0:
                     self._build_neighbors(x, control)
                     self._built_for, fresh = key, True
-            alpha = (sub + 1) / cfg.substeps
+            alpha = (sub + 1) / substeps
             for run in range(kernels.MAX_SUBSTEP_RUNS):
                 if partitioned:
                     result = self._substep_partitioned(
@@ -438,8 +493,8 @@ class Solver:
             excess = result if partitioned else 0.0
             self._read = (self._read + contact_passes) % 2
 
-    def _step_serial(self, x, v, control: Control, tether, contact_from: int, h: float,
-                     key) -> None:
+    def _step_serial(self, x, v, control: Control, tether, contact_from: int,
+                     substeps: int, h: float, key) -> None:
         """One frame of :attr:`SpringSchedule.SERIAL` (see :func:`kernels.step_frame_serial`):
         one launch, and where a list outgrew its row, a regrowth and a launch on from
         that substep."""
@@ -449,7 +504,7 @@ class Solver:
         first, lists_state = 0, 1 if self._built_for == key else 0
         while True:
             self._step_frame_serial(
-                cfg.iterations, contact_from, first, cfg.substeps, lists_state,
+                cfg.iterations, contact_from, first, substeps, lists_state,
                 self._frame_out, x, v, self._x_prev, self._x_pred, self._w, self._dx,
                 self._lam, self._props, self._room, control.enabled_d, control.attach_d,
                 control.attach_offset_d, control.handle_d, tether, control.tether_length_d,
@@ -471,9 +526,9 @@ class Solver:
             for _ in range(missed):
                 self._missed()
             self._built_for = key if valid else None
-            if stopped >= cfg.substeps:
+            if stopped >= substeps:
                 # each substep's contact passes flipped the count row (see the kernel)
-                self._read = (self._read + cfg.substeps * (cfg.iterations - contact_from)) % 2
+                self._read = (self._read + substeps * (cfg.iterations - contact_from)) % 2
                 return
             # A list outgrew its row: grow the rows (the regular build does) and go on,
             # with the margin that build was for.

@@ -84,6 +84,38 @@ def test_free_fall_error_is_the_integrators_lag_and_shrinks_with_substeps(ti_cpu
     assert errors[0] > errors[1] > errors[2]
 
 
+def _falling_sheet(config: SolverConfig, frames: int):
+    """(substeps per frame, end positions (N,3) m) of a sheet falling from 1 m onto a
+    plane for ``frames`` frames."""
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(30, 0.3, origin=(-0.15, -0.15, 1.0)))
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0), friction=0.6))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model, config)
+    per_frame = []
+    for _ in range(frames):
+        before = solver.substep_count
+        solver.step(state, state, control, 1 / 60)
+        per_frame.append(solver.substep_count - before)
+    return per_frame, state.positions()
+
+
+def test_fast_garments_take_more_substeps_and_replay_identically(ti_cpu):
+    cfg = SolverConfig(max_substeps=120)
+    per_frame, x = _falling_sheet(cfg, 60)
+    # travel per substep <= 0.08 of the contact distance (0.8 x 10 mm edges): 40 while
+    # slower than 1.6 m/s, up to ~114 as the fall reaches 4.4 m/s, 40 again at rest.
+    assert per_frame[0] == 40 and max(per_frame) > 80 and per_frame[-1] == 40
+    assert all(40 <= k <= 120 for k in per_frame)
+    again, x2 = _falling_sheet(cfg, 60)
+    assert again == per_frame and np.array_equal(x, x2)
+    fixed, _ = _falling_sheet(SolverConfig(), 5)
+    assert fixed == [40] * 5  # off by default
+    with pytest.raises(ValueError, match="max_substeps"):
+        SolverConfig(substeps=40, max_substeps=20)
+
+
 def _corner_lift(long_range: bool) -> float:
     n = 25
     v, f = grid_cloth(n, 0.5, origin=(0, 0, 0.01))
@@ -104,7 +136,8 @@ def _corner_lift(long_range: bool) -> float:
 
 def test_long_range_attachments_bound_the_stretch_of_a_corner_lift(ti_cpu):
     free, tethered = _corner_lift(False), _corner_lift(True)
-    # Measured at the default 40 x 1 substeps: 4.4 % without, 2.7 % with.
+    # At rest after the lift, default settings: 4.4 % without, 2.7 % with. Not yet the
+    # issue's bound at every frame: the peaks during the lift are 12.1 % and 6.0 %.
     assert tethered < 0.05
     assert tethered < 0.7 * free
 
