@@ -9,7 +9,8 @@
 Per scene (scene defaults: garment count, resolution, solver): the pile of ``--seed`` is
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
 snapshot of it (restored before each). Printed per scene: particles, wall s and simulated s
-per attempt (min / median), their ratio (1.0 is real time), neighbour-list builds per frame,
+per attempt (min / median), their ratio (1.0 is real time), substeps per frame (more where
+garments move fast, see ``SolverConfig.max_substeps``), neighbour-list builds per frame,
 substeps run again per frame (their lists were not valid for the positions their contact
 passes read), dropped contact candidates, substeps that may have missed a contact
 (``ContactStats.missed``), the fastest particle of each attempt (m/s, at frame ends: what
@@ -120,6 +121,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         env.restore(snap)
         builds0 = solver.neighbor_builds
         redos0, missed0 = solver.stats.redos, solver.stats.missed
+        substeps0 = solver.substep_count
         peak[0] = 0.0
         env.on_frame = track_speed
         start = time.perf_counter()
@@ -132,7 +134,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         builds = solver.neighbor_builds - builds0
         rows.append(dict(
             wall_s=wall, sim_s=out.sim_time, outcome=out.reason.value,
-            builds=builds, substeps=frames * solver.config.substeps,
+            builds=builds, substeps=solver.substep_count - substeps0,
+            substeps_per_frame=(solver.substep_count - substeps0) / frames,
             builds_per_frame=builds / frames,
             redos_per_frame=(solver.stats.redos - redos0) / frames,
             missed_substeps=solver.stats.missed - missed0,
@@ -143,7 +146,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
                                      + pile.state.velocities().tobytes()).hexdigest()[:16],
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
-            f"simulated, {rows[-1]['builds_per_frame']:.2f} builds/frame, "
+            f"simulated, {rows[-1]['substeps_per_frame']:.1f} substeps/frame, "
+            f"{rows[-1]['builds_per_frame']:.2f} builds/frame, "
             f"{rows[-1]['redos_per_frame']:.2f} substeps run again/frame, fastest particle "
             f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after")
     if profile:
@@ -168,6 +172,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         attempts=attempts, wall_s_min=min(walls), wall_s_median=statistics.median(walls),
         sim_s_median=statistics.median(sims),
         wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
+        substeps_per_frame_mean=float(np.mean([r["substeps_per_frame"] for r in rows])),
         builds_per_frame_mean=float(np.mean([r["builds_per_frame"] for r in rows])),
         redos_per_frame_mean=float(np.mean([r["redos_per_frame"] for r in rows])),
         missed_substeps=sum(r["missed_substeps"] for r in rows),
@@ -254,6 +259,7 @@ def main(argv=None) -> int:
               f"{r['garments']} garments; attempt wall {r['wall_s_min']:.1f} / "
               f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
               f"simulated = {r['wall_per_sim_median']:.1f}x real time; "
+              f"{r['substeps_per_frame_mean']:.1f} substeps/frame, "
               f"{r['builds_per_frame_mean']:.2f} builds/frame, "
               f"{r['redos_per_frame_mean']:.2f} substeps run again/frame; fastest particle "
               f"{r['max_particle_speed_median']:.1f} m/s (median); dropped "

@@ -185,8 +185,11 @@ def test_pick_place_onto_the_floor_fails_and_ends_the_episode(env, start):
 
 def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start, retrievable):
     # Shrink the pile region so that the lower garment already lies partly outside it when
-    # the retrieval starts (as if an earlier action had pulled it over the edge). Retrieving
-    # the top garment does not move it: not dragged out by this retrieval.
+    # the retrieval starts (as if an earlier action had pulled it over the edge). Only what
+    # the action adds counts: where the garment is where it was, it is not dragged out;
+    # after the retrieval it is exactly when its outside fraction grew by more than the
+    # rule's fraction (whether this pile's retrieval drags it depends on the pile: at
+    # 2026-12 it moved 10 cm, from 45 % to 90 % outside).
     from scenes.judge import Judge
 
     snap, obs = start
@@ -198,15 +201,20 @@ def test_garment_left_outside_before_the_action_is_not_dragged_by_it(env, start,
     cut = float(np.median(xo[:, 0]))
     shrunk = BoxRegion(lo=(cut, region.lo[1], region.lo[2]), hi=region.hi)
     config, judge = env.config, env._judge
+    rule = config.judge.dragged_fraction
     try:
         env.config = config.replace(pile_region=shrunk)
         env._judge = Judge.for_model(env.config, env.pile.model)
-        before = env.judge.outside_fractions(env.pile.state.positions())[other]
-        assert before > config.judge.dragged_fraction  # absolutely, it counts as "out"
+        x0 = env.pile.state.positions()
+        before = env.judge.outside_fractions(x0)
+        assert before[other] > rule  # absolutely, it counts as "out"
+        assert env.judge.dragged_out(before, x0, [other]) == ()
         out = env.retrieve(point)
+        grown = env.judge.outside_fractions(env.pile.state.positions())[other] - before[other]
     finally:
         env.config, env._judge = config, judge
-    assert out.success and out.moved_out == (), out
+    assert out.moved_out == ((other,) if grown > rule else ()), (out, grown)
+    assert out.success == (grown <= rule), out
 
 
 def test_support_relation_uses_the_scene_parameters(env, start):
