@@ -61,9 +61,13 @@ def _piles(root: pathlib.Path, kind: SampleKind) -> list[int]:
     return sorted(_load(root, kind)["pile_seed"].tolist())
 
 
-def _skipped(root: pathlib.Path) -> set[int]:
+def _skipped(root: pathlib.Path, kind: SampleKind | None = None) -> set[int]:
+    """Seeds of the piles skipped (for ``kind`` samples only, or for any kind)."""
     p = root / CS.SKIPPED
-    return {d["pile_seed"] for d in json.loads(p.read_text())["piles"]} if p.exists() else set()
+    if not p.exists():
+        return set()
+    return {d["pile_seed"] for d in json.loads(p.read_text())["piles"]
+            if kind is None or d["kind"] == kind.value}
 
 
 def _assert_same(a: pathlib.Path, b: pathlib.Path, piles: set[int] | None = None) -> None:
@@ -290,10 +294,13 @@ def two_workers(tmp_path_factory):
 def test_two_local_workers_write_every_pile_once(two_workers):
     out, stats = two_workers
     seeds = [C.pile_seed(SMALL["seed"], i) for i in range(SMALL["piles"])]
-    skipped = _skipped(out)
-    built = sorted(set(seeds) - skipped)
-    assert stats.piles_done == SMALL["piles"] and len(built) >= 2
+    assert stats.piles_done == SMALL["piles"]
     for kind, per_pile in ((SampleKind.RETRIEVAL, R), (SampleKind.ADAPTATION, Q)):
+        # A pile is skipped per kind: one whose retrieval was dropped still gives its
+        # pick-and-places (here, since stop 29's piles, the second pile's retrieval
+        # diverged: a particle over SolverConfig.max_speed).
+        built = sorted(set(seeds) - _skipped(out, kind))
+        assert built
         m = read_manifest(out / kind.value)
         assert m["sample_kind"] == kind.value and m["num_points"] == SMALL["num_points"]
         assert m["meta"]["collect"]["washer"]["retrievals_per_pile"] == R
