@@ -194,6 +194,9 @@ class Control:
         self.enabled_version = 0
         self.tether = np.full(n, -1, dtype=np.int32)
         self.tether_length = np.zeros(n, dtype=np.float32)
+        # Particle positions [m] at the last grasp, shape (particle_count, 3), or None: a
+        # tether is never shorter than its particle's distance to its anchor then.
+        self.grasp_positions: np.ndarray | None = None
         self.attach_d = ti.ndarray(ti.i32, shape=n)
         self.attach_offset_d = ti.ndarray(ti.math.vec3, shape=n)
         # Long-range attachments: anchor (a grasped particle, -1: none) and rest geodesic
@@ -256,6 +259,7 @@ class Control:
         gripper.active = near.size > 0
         self.attach[near] = gripper.index
         self.attach_offset[near] = (x[near] - point).astype(np.float32)
+        self.grasp_positions = x.astype(np.float32)
         self._dirty = True
         return near
 
@@ -336,6 +340,14 @@ class Control:
         reached = np.isfinite(dist) & (self.attach < 0)
         self.tether[reached] = source[reached]
         self.tether_length[reached] = dist[reached]
+        if self.grasp_positions is not None:
+            # Where a garment is already stretched beyond its rest distance from the grasp
+            # (a pile pressed it so), a rest-length tether would snap it back within one
+            # substep: 7 mm in 0.4 ms is 18 m/s, and a 4 cm washer pile's retrieval
+            # diverged (> 40 m/s) at its start. From there on it only keeps it from more.
+            x = self.grasp_positions.astype(np.float64)
+            now = np.linalg.norm(x[reached] - x[source[reached]], axis=1)
+            self.tether_length[reached] = np.maximum(dist[reached], now)
 
     # Snapshots --------------------------------------------------------------------------
     def snapshot(self) -> dict:
@@ -344,6 +356,8 @@ class Control:
             attach_offset=self.attach_offset.copy(),
             garment_enabled=self.garment_enabled.copy(),
             grippers=copy.deepcopy(self.grippers),
+            grasp_positions=None if self.grasp_positions is None
+            else self.grasp_positions.copy(),
         )
 
     def restore(self, snap: dict) -> None:
@@ -352,4 +366,6 @@ class Control:
         self.garment_enabled[:] = snap["garment_enabled"]
         self.enabled_version += 1
         self.grippers = copy.deepcopy(snap["grippers"])
+        grasped = snap.get("grasp_positions")
+        self.grasp_positions = None if grasped is None else grasped.copy()
         self._dirty = True

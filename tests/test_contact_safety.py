@@ -374,3 +374,25 @@ def test_sheets_started_inside_each_others_reach_end_the_same_at_any_margin(ti_c
         x, stats = _corner_yanked_over_a_sheet(margin, "serial", gap=0.02, frames=12)
         np.testing.assert_array_equal(x, reference, err_msg=f"margin {margin}")
         assert stats.missed == 0
+
+
+def test_a_grasp_never_snaps_a_stretched_garment_back(ti_cpu):
+    # A weightless sheet stretched 10 % (as a pile can press one) grasped by a corner:
+    # tethers at the rest distance pulled its far particles back within one substep and
+    # the first frame diverged (45 m/s); tethers no shorter than the distance at the grasp
+    # leave the springs' own pull (7.5 m/s).
+    v, f = grid_cloth(20, 0.4, origin=(0, 0, 0.5))
+    b = tg.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    b.add_cloth(v, f)
+    model = b.finalize()
+    x = np.asarray(v) * [1.1, 1.1, 1.0]
+    state, control = model.state(positions=x), model.control()
+    solver = Solver(model)
+    g = control.add_gripper(speed=0.5)
+    control.grasp(g, state, x[0], radius=1e-3)
+    solver.step(state, state, control, 1 / 60)
+    assert solver.max_speeds(state, control).max() < 15.0
+    control.sync()
+    far = control.tether >= 0
+    anchor = x[control.tether[far]]
+    assert np.all(control.tether_length[far] >= np.linalg.norm(x[far] - anchor, axis=1) - 1e-6)
