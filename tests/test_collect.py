@@ -297,8 +297,8 @@ def test_two_local_workers_write_every_pile_once(two_workers):
     assert stats.piles_done == SMALL["piles"]
     for kind, per_pile in ((SampleKind.RETRIEVAL, R), (SampleKind.ADAPTATION, Q)):
         # A pile is skipped per kind: one whose retrieval was dropped still gives its
-        # pick-and-places (here, since stop 29's piles, the second pile's retrieval
-        # diverged: a particle over SolverConfig.max_speed).
+        # pick-and-places (at stop 29, before tethers kept the stretch a grasp found, the
+        # second pile's retrieval diverged: a particle over SolverConfig.max_speed).
         built = sorted(set(seeds) - _skipped(out, kind))
         assert built
         m = read_manifest(out / kind.value)
