@@ -408,9 +408,7 @@ class Solver:
         if (cfg.max_substeps is None or cfg.max_substeps == cfg.substeps
                 or self.model.num_garments == 0):
             return cfg.substeps
-        self._measure_particles(state.x, state.v, self.model.garment_d, control.enabled_d,
-                                self._measure)
-        speed = self._measure.to_numpy()[:, 0].astype(np.float64)
+        speed = self.max_speeds(state, control).astype(np.float64)
         if control.grippers:
             speed = np.maximum(speed, float(np.linalg.norm(handles[1] - handles[0], axis=-1)
                                             .max()) / dt)
