@@ -364,14 +364,15 @@ def _owns(ri, i, rj, j):
 def _scan_run(
     i, xi, ri, gi, count, first, last, margin, bucket_items: ti.template(),
     bucket_points: ti.template(), rest: ti.template(), excl_offsets: ti.template(),
-    excl_indices: ti.template(), nbr: ti.template(),
+    excl_indices: ti.template(), moved: ti.template(), nbr: ti.template(),
 ):
-    """Append the partners of i that i owns (:func:`_owns`) among bucket slots
+    """Append the partners of i that i owns (:func:`_owns`), and those whose rows a
+    partial build keeps (``moved`` 0, see :func:`_build_lists`), among bucket slots
     [first, last) to its row (sorted later)."""
     for slot in range(first, last):
         q = bucket_points[slot]
         item = bucket_items[slot]
-        if _owns(ri, i, q[3], item[0]):
+        if _owns(ri, i, q[3], item[0]) or moved[item[0]] == 0:
             reach = _pair_distance(ri, q[3])
             d = xi - ti.Vector([q[0], q[1], q[2]])
             within = reach + margin + LIST_SLACK
@@ -420,21 +421,22 @@ def _sort_by_bucket(
 def _find_partners(
     i, x: ti.template(), rest: ti.template(), radius: ti.template(), garment: ti.template(),
     excl_offsets: ti.template(), excl_indices: ti.template(), bucket_start: ti.template(),
-    bucket_items: ti.template(), bucket_points: ti.template(), nbr: ti.template(),
-    cell, margin, mask,
+    bucket_items: ti.template(), bucket_points: ti.template(), moved: ti.template(),
+    nbr: ti.template(), cell, margin, kept_reach, mask,
 ):
-    """Fill nbr[i] with the partners that enabled particle i owns (:func:`_owns`); returns
-    their count.
+    """Fill nbr[i] with the partners of enabled particle i that :func:`_scan_run` takes;
+    returns their count.
 
-    Scans the rows of cells (along x) within 2 r_i + ``margin`` m of x_i (the contact
-    distance of every pair i owns, plus the margin), each only over the cells its part
-    of the query sphere crosses."""
+    Scans the rows of cells (along x) within max(2 r_i, ``kept_reach``) + ``margin`` m of
+    x_i (the contact distance of every pair i owns, or of any pair with a particle whose
+    row is kept, plus the margin), each only over the cells its part of the query sphere
+    crosses."""
     inv_cell = 1.0 / cell
     xi = x[i]
     ri = radius[i]
     gi = garment[i]
     ci = _cell_of(xi, inv_cell)
-    search = _pair_distance(ri, ri) + margin + LIST_SLACK  # the largest of the pairs i owns
+    search = ti.max(_pair_distance(ri, ri), kept_reach) + margin + LIST_SLACK
     span = ti.cast(ti.ceil(search * inv_cell), ti.i32)
     count = 0
     for dz in range(-span, span + 1):
@@ -453,7 +455,7 @@ def _find_partners(
                     count = _scan_run(
                         i, xi, ri, gi, count, bucket_start[b0],
                         bucket_start[b0 + run_end - cx + 1], margin, bucket_items,
-                        bucket_points, rest, excl_offsets, excl_indices, nbr,
+                        bucket_points, rest, excl_offsets, excl_indices, moved, nbr,
                     )  # fmt: skip
                     cx = run_end + 1
     return count
@@ -483,46 +485,86 @@ def _measure_positions(
             boxes[BUILD_HI, b] = hi
 
 
+#: A partial build keeps the row of each particle that moved less than this share of the
+#: margin since its row was built. Kept particles keep their drift, which the validity
+#: check then counts against the margin: two of them close in by at most 2 sqrt(3) times
+#: it within their blocks' boxes (0.43 of the margin), so the next check cannot fire on
+#: them alone, and the moved ones get most of the margin back.
+KEPT_DRIFT = 0.125
+
+
 @ti.func
 def _build_lists(
     stride: ti.template(), x: ti.template(), x_build: ti.template(), rest: ti.template(),
     radius: ti.template(), garment: ti.template(), enabled: ti.template(),
     excl_offsets: ti.template(), excl_indices: ti.template(), bucket_of: ti.template(),
     bucket_start: ti.template(), bucket_items: ti.template(), bucket_points: ti.template(),
-    own_count: ti.template(), nbr: ti.template(), nbr_count: ti.template(),
-    longest: ti.template(), spread: ti.template(), spread_starts: ti.template(),
-    boxes: ti.template(), list_margin: ti.template(), cell, margin,
+    moved: ti.template(), own_count: ti.template(), nbr: ti.template(),
+    nbr_count: ti.template(), longest: ti.template(), spread: ti.template(),
+    spread_starts: ti.template(), boxes: ti.template(), list_margin: ti.template(), cell,
+    margin, contact, partial,
 ):
     """The work of :func:`build_neighbors`; ``stride`` is CHUNK where its loops run in
-    parallel (at the top of a kernel), 1 where they run in a serial loop."""
+    parallel (at the top of a kernel), 1 where they run in a serial loop.
+
+    ``partial`` != 0 (lists valid for the state, built with ``margin`` m, complete): only
+    the particles that moved more than KEPT_DRIFT x ``margin`` since their row was built
+    get a new row and x_build; the others' rows keep their partners that did not move and
+    gain the moved ones within reach. The invariant holds as after a full build: every
+    pair missing from the lists was at least its contact distance + margin apart at
+    x_build, each particle's position at its last row, so the checks need no change.
+    Moved particles search the reach of any pair (``contact``), the kept ones search
+    nothing. The rows hold what a full build would give, plus pairs that left reach since,
+    so the contact sums (over pairs in reach, by index) are the same."""
     mask = bucket_start.shape[0] - 3
     longest[0] = 0
     list_margin[0] = margin
-    _sort_by_bucket(x, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
-                    bucket_points, 1.0 / cell, mask)
+    drift2 = (KEPT_DRIFT * margin) ** 2
     for i in range(x.shape[0]):
-        x_build[i] = x[i]
+        flag = 1
+        if partial != 0:
+            d = x[i] - x_build[i]
+            flag = ti.cast(enabled[i] != 0 and d.dot(d) > drift2, ti.i32)
+        if flag != 0:
+            x_build[i] = x[i]
+        moved[i] = flag
+    _sort_by_bucket(x_build, radius, garment, enabled, bucket_of, bucket_start, bucket_items,
+                    bucket_points, 1.0 / cell, mask)
+    kept_reach = 0.0
+    if partial != 0:
+        kept_reach = contact
+    for i in range(x.shape[0]):
         count = 0
         if enabled[i] != 0:
-            count = _find_partners(i, x, rest, radius, garment, excl_offsets, excl_indices,
-                                   bucket_start, bucket_items, bucket_points, nbr,
-                                   cell, margin, mask)
+            if moved[i] != 0:
+                count = _find_partners(i, x_build, rest, radius, garment, excl_offsets,
+                                       excl_indices, bucket_start, bucket_items,
+                                       bucket_points, moved, nbr, cell, margin, kept_reach,
+                                       mask)
+            else:  # its partners that did not move (the moved ones add themselves below)
+                for k in range(nbr_count[i]):
+                    j = nbr[i, k]
+                    if moved[j] == 0:
+                        nbr[i, count] = j
+                        count += 1
         own_count[i] = count
         nbr_count[i] = count
     for i in range(x.shape[0]):
-        # Slots below own_count[j] are j's own finds, never written here.
-        for k in range(ti.min(own_count[i], nbr.shape[1])):
-            j = nbr[i, k]
-            slot = ti.atomic_add(nbr_count[j], 1)
-            if slot < nbr.shape[1]:
-                nbr[j, slot] = i
+        # Slots below own_count[j] are j's own finds or kept partners, never written here.
+        if moved[i] != 0:
+            for k in range(ti.min(own_count[i], nbr.shape[1])):
+                j = nbr[i, k]
+                slot = ti.atomic_add(nbr_count[j], 1)
+                if slot < nbr.shape[1]:
+                    nbr[j, slot] = i
     for i in range(x.shape[0]):
         count = nbr_count[i]
         ti.atomic_max(longest[0], count)
-        if count <= nbr.shape[1]:
+        # A kept row that gained nothing is still sorted.
+        if count <= nbr.shape[1] and (moved[i] != 0 or count != own_count[i]):
             count = _sort_row(i, count, nbr)
         nbr_count[i] = ti.min(count, nbr.shape[1])
-    _measure_positions(stride, x, enabled, spread, spread_starts, boxes)
+    _measure_positions(stride, x_build, enabled, spread, spread_starts, boxes)
 
 
 @ti.kernel
@@ -539,6 +581,7 @@ def build_neighbors(
     bucket_start: IArr,
     bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
+    moved: IArr,
     own_count: IArr,
     nbr: IArr2,
     nbr_count: IArr,
@@ -549,6 +592,7 @@ def build_neighbors(
     list_margin: FArr,
     contact: ti.f32,
     margin: ti.f32,
+    partial: ti.i32,
 ):
     """Spatial-hash neighbour lists: for each enabled particle i, every enabled particle j that
     may collide with it and lies within 2 max(r_i, r_j) + ``margin`` (+ LIST_SLACK) m, in
@@ -567,11 +611,15 @@ def build_neighbors(
     ``own_count`` (N,) keeps how many each found; a second pass adds the owner to each
     partner's row (atomic slots, in any order). Rows are then sorted by index, so they do
     not depend on the order candidates were visited or added in: deterministic.
+
+    ``partial`` != 0: rebuild only the rows of the particles that moved (``moved`` (N,)
+    gets 1 for them; see :func:`_build_lists`), x_build being each particle's position
+    at its row's build.
     """
     _build_lists(CHUNK, x, x_build, rest, radius, garment, enabled, excl_offsets,
-                 excl_indices, bucket_of, bucket_start, bucket_items, bucket_points, own_count,
-                 nbr, nbr_count, longest, spread, spread_starts, boxes, list_margin,
-                 _cell(contact, margin), margin)
+                 excl_indices, bucket_of, bucket_start, bucket_items, bucket_points, moved,
+                 own_count, nbr, nbr_count, longest, spread, spread_starts, boxes, list_margin,
+                 _cell(contact, margin), margin, contact, partial)
 
 
 @ti.func
@@ -1177,6 +1225,7 @@ def step_frame_serial(
     bucket_start: IArr,
     bucket_items: IVec2Arr,
     bucket_points: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
+    moved: IArr,
     own_count: IArr,
     longest: IArr,
     list_margin: FArr,
@@ -1206,13 +1255,14 @@ def step_frame_serial(
     built. ``read`` is the contact-count row of the frame's first substep (it alternates
     per contact pass). Lists are built with ``margin`` m, or a wider one for a substep
     run again (see :func:`_redo_margin`); ``list_margin`` (1,) m holds the margin of the
-    lists held. ``frame_out`` (7,) gets the substep it stopped at (``substeps``: done;
+    lists held. ``frame_out`` (8,) gets the substep it stopped at (``substeps``: done;
     less: a build found a list longer than the rows of ``nbr``, so the lists are invalid:
     grow the rows, build with ``list_margin`` and call again from there with state 2), the
     state of the lists after it (0 or 1), the builds that fitted, the longest list built,
     the substeps run again (see LISTS_MISSED), the builds of a wider margin for them and
     the substeps kept although their last run still found its lists invalid (after
-    MAX_SUBSTEP_RUNS runs).
+    MAX_SUBSTEP_RUNS runs), and how many of the builds were partial (valid lists of the
+    margin, so only the moved particles' rows were built: see :func:`_build_lists`).
     """
     gravity = vec3(gx, gy, gz)
     with_lists = ti.static(contact_from < iterations)
@@ -1222,6 +1272,7 @@ def step_frame_serial(
     valid = lists_state != 0
     fresh = lists_state == 2  # the lists were built at this substep's start
     builds = 0
+    partials = 0
     most = 0
     redos = 0
     widened = 0
@@ -1238,11 +1289,13 @@ def step_frame_serial(
                 excess = _lists_excess(boxes, list_margin[0], contact, DISP_LO)
                 check = False
             if not valid or excess > 0.0:
+                # Valid lists of this margin need only the moved particles' rows anew.
+                partial = ti.cast(valid and build_margin == list_margin[0], ti.i32)
                 _build_lists(1, x, x_build, rest, radius, garment, enabled, excl_offsets,
                              excl_indices, bucket_of, bucket_start, bucket_items,
-                             bucket_points, own_count, nbr, nbr_count, longest, spread,
+                             bucket_points, moved, own_count, nbr, nbr_count, longest, spread,
                              spread_starts, boxes, list_margin, _cell(contact, build_margin),
-                             build_margin)
+                             build_margin, contact, partial)
                 fresh = True
                 most = ti.max(most, longest[0])
                 valid = longest[0] <= nbr.shape[1]
@@ -1250,6 +1303,7 @@ def step_frame_serial(
                     stopped = sub
                     break
                 builds += 1
+                partials += partial
         alpha = ti.cast(sub + 1, ti.f32) / ti.cast(substeps, ti.f32)
         _substep_blocks(1, iterations, contact_from, x, v, x_prev, x_pred, w, x_seen, lam,
                         props, room, enabled, attach, attach_offset, handles, tether, tether_length,
@@ -1287,3 +1341,4 @@ def step_frame_serial(
     frame_out[4] = redos
     frame_out[5] = widened
     frame_out[6] = missed
+    frame_out[7] = partials

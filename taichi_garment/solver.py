@@ -288,6 +288,7 @@ class Solver:
         self._read = 0
         self._counts_of = None
         self._own_count = ti.ndarray(ti.i32, shape=n)
+        self._moved = ti.ndarray(ti.i32, shape=n)  # 1: the last build made its row anew
         self._longest = ti.ndarray(ti.i32, shape=1)
         spread, spread_starts = spread_blocks(model.data)
         self._spread = _ndarray(spread, ti.i32)
@@ -298,6 +299,7 @@ class Solver:
         # for a substep run again (kernels._redo_margin); builds write it, checks read it.
         self._list_margin = ti.ndarray(ti.f32, shape=1)
         self._list_margin.fill(self.config.contact_margin)
+        self._lists_margin = None  # the same, as the last build left it (None: no build)
         self.stats = ContactStats()
         # m: each garment's typical (median) self-contact distance, what its particles may
         # travel a fraction of per substep (SolverConfig.max_substeps). Not the smallest:
@@ -318,7 +320,7 @@ class Solver:
         self._undo_substep = _Launcher(kernels.undo_substep)
         self._redo_margin = _Launcher(kernels.redo_margin)
         self._step_frame_serial = _Launcher(kernels.step_frame_serial)
-        self._frame_out = ti.ndarray(ti.i32, shape=7)
+        self._frame_out = ti.ndarray(ti.i32, shape=8)
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
         # The Model's static per-particle arrays in one (see kernels.Props).
@@ -442,7 +444,8 @@ class Solver:
                         contact,
                     )  # fmt: skip
                 if self._built_for != key or excess > 0.0:
-                    self._build_neighbors(x, control)
+                    # Lists valid for this state need only the moved particles' rows anew.
+                    self._build_neighbors(x, control, partial=self._built_for == key)
                     self._built_for, fresh = key, True
             alpha = (sub + 1) / substeps
             for run in range(kernels.MAX_SUBSTEP_RUNS):
@@ -510,14 +513,16 @@ class Solver:
                 self._hits, self._contacts, self._x_build, self._v_start, self._spread,
                 self._spread_starts, self._boxes, m.rest_d, m.radius_d, m.garment_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-                self._bucket_items, self._bucket_points, self._own_count, self._longest,
+                self._bucket_items, self._bucket_points, self._moved, self._own_count,
+                self._longest,
                 self._list_margin, *colliders.args, colliders.num_colliders, gx, gy, gz, h,
                 1.0 / h, cfg.contact_relaxation, self._read, cfg.contact_margin,
                 2.0 * m.max_contact_radius,
             )  # fmt: skip
-            stopped, valid, builds, longest, redos, widened, missed = (
+            stopped, valid, builds, longest, redos, widened, missed, partials = (
                 int(a) for a in self._frame_out.to_numpy())
             self.stats.builds += builds
+            self.stats.partial_builds += partials
             self.stats.redos += redos
             self.stats.widened += widened
             self.stats.longest_list = max(self.stats.longest_list, longest)
@@ -549,28 +554,36 @@ class Solver:
             )  # fmt: skip
         self.stats.missed += 1
 
-    def _build_neighbors(self, x, control: Control, margin: float | None = None) -> None:
+    def _build_neighbors(self, x, control: Control, margin: float | None = None, *,
+                         partial: bool = False) -> None:
         """Build the neighbour lists with ``margin`` m (None: the config's); while a list
         did not fit its row, grow the rows and build again (the kernel counts what each
-        list needed)."""
+        list needed). ``partial``: the lists are valid for ``x``'s state and complete, so
+        where they hold this margin only the moved particles' rows are built anew
+        (kernels._build_lists)."""
         m = self.model
         if margin is None:
             margin = self.config.contact_margin
+        partial = partial and margin == self._lists_margin
         while True:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
                 m.excl_offsets_d, m.excl_indices_d, self._bucket_of, self._bucket_start,
-                self._bucket_items, self._bucket_points, self._own_count, self._nbr,
-                self._nbr_count, self._longest, self._spread, self._spread_starts,
+                self._bucket_items, self._bucket_points, self._moved, self._own_count,
+                self._nbr, self._nbr_count, self._longest, self._spread, self._spread_starts,
                 self._boxes, self._list_margin, 2.0 * m.max_contact_radius, margin,
+                int(partial),
             )  # fmt: skip
+            self._lists_margin = margin
             longest = int(self._longest.to_numpy()[0])
             self.stats.longest_list = max(self.stats.longest_list, longest)
             if longest <= self._nbr.shape[1]:
                 break
-            self._grow_lists(longest)
+            self._grow_lists(longest)  # new, empty rows: a full build
             self.stats.regrowths += 1
+            partial = False
         self.stats.builds += 1
+        self.stats.partial_builds += int(partial)
 
     def _grow_lists(self, longest: int) -> None:
         """Rows of the neighbour lists (and of the contact passes' partners) for
@@ -649,6 +662,8 @@ class ContactStats:
 
     Attributes:
         builds: list builds.
+        partial_builds: of them, builds that made only the moved particles' rows anew
+            (the lists were valid, of the config's margin: kernels._build_lists).
         regrowths: builds redone because a list was longer than its row (the rows then
             grew: no candidate is ever dropped).
         longest_list: the most partners one particle had.
@@ -664,6 +679,7 @@ class ContactStats:
     """
 
     builds: int = 0
+    partial_builds: int = 0
     regrowths: int = 0
     longest_list: int = 0
     redos: int = 0

@@ -202,6 +202,52 @@ def test_neighbour_lists_hold_exactly_the_pairs_in_reach_from_both_ends(ti_cpu):
         assert list(row) == sorted(want), i
 
 
+def test_a_partial_build_remakes_the_moved_rows_and_lists_what_a_full_build_does(ti_cpu):
+    # The coarse and fine sheets crumpled into each other; the fine one then moves 8 mm
+    # (more than the kept drift, less than its reach), the coarse one stays: a partial
+    # build makes only the fine sheet's rows anew, and every row must hold exactly the
+    # rule's pairs at the new positions, as a full build's would.
+    rng = np.random.default_rng(1)
+    b = tg.ModelBuilder()
+    for n, size in ((9, 0.24), (14, 0.12)):
+        v, f = grid_cloth(n, size)
+        b.add_cloth(v * 0.5 + rng.normal(0, 0.01, v.shape) + (0, 0, 0.1), f, rest_vertices=v)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    solver = Solver(model)
+    control.sync()
+    solver._build_neighbors(state.x, control)
+    x = state.positions()
+    fine = model.garment_slice(1)
+    x[fine] += np.float32(0.008) * np.array([0.6, 0.0, -0.8], np.float32)
+    state.set_positions(x)
+    solver._build_neighbors(state.x, control, partial=True)
+    assert solver.stats.builds == 2 and solver.stats.partial_builds == 1
+    moved = solver._moved.to_numpy().astype(bool)
+    assert moved[fine].all() and not moved[model.garment_slice(0)].any()
+    counts, rows = solver._nbr_count.to_numpy(), solver._nbr.to_numpy()
+    expected = _brute_force_partners(model, x.astype(np.float64),
+                                     solver.config.contact_margin)
+    across = sum(len(e - set(range(fine.start, fine.stop))) for e in expected[fine])
+    assert across > 20  # pairs between the sheets, found from the moved side
+    for i, want in enumerate(expected):
+        assert list(rows[i, : counts[i]]) == sorted(want), i
+
+
+def test_partial_builds_change_the_cost_never_the_result(ti_cpu, monkeypatch):
+    # The yanked sheet moves, the other one stays: most builds remake only the moving
+    # rows. Builds that remake every row must give the same motion bit for bit.
+    x, stats = _corner_yanked_over_a_sheet(0.006, "partitioned")
+    assert stats.partial_builds > stats.builds // 2 and stats.missed == 0
+    full = Solver._build_neighbors
+    monkeypatch.setattr(Solver, "_build_neighbors",
+                        lambda self, x, control, margin=None, partial=False:
+                        full(self, x, control, margin))
+    x_full, stats_full = _corner_yanked_over_a_sheet(0.006, "partitioned")
+    assert stats_full.partial_builds == 0
+    np.testing.assert_array_equal(x, x_full)
+
+
 def test_spread_blocks_are_compact_patches_covering_every_particle_once(ti_cpu):
     from taichi_garment.solver import SPREAD_BLOCK_PARTICLES, spread_blocks
 
