@@ -10,7 +10,8 @@ Per scene (scene defaults: garment count, resolution, solver): the pile of ``--s
 built and settled, then ``--attempts`` retrievals at random visible points are run from one
 snapshot of it (restored before each). Printed per scene: particles, wall s and simulated s
 per attempt (min / median), their ratio (1.0 is real time), substeps per frame (more where
-garments move fast, see ``SolverConfig.max_substeps``), neighbour-list builds per frame,
+garments move fast, see ``SolverConfig.max_substeps``), neighbour-list builds per frame
+(and how many of them were partial, remaking only the rows of the particles that moved),
 substeps run again per frame (their lists were not valid for the positions their contact
 passes read), dropped contact candidates, substeps that may have missed a contact
 (``ContactStats.missed``), the fastest particle of each attempt (m/s, at frame ends: what
@@ -119,7 +120,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
 
     for k, point in enumerate(points):
         env.restore(snap)
-        builds0 = solver.neighbor_builds
+        builds0, partials0 = solver.neighbor_builds, solver.stats.partial_builds
         redos0, missed0 = solver.stats.redos, solver.stats.missed
         substeps0 = solver.substep_count
         peak[0] = 0.0
@@ -137,6 +138,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             builds=builds, substeps=solver.substep_count - substeps0,
             substeps_per_frame=(solver.substep_count - substeps0) / frames,
             builds_per_frame=builds / frames,
+            partial_builds_per_frame=(solver.stats.partial_builds - partials0) / frames,
             redos_per_frame=(solver.stats.redos - redos0) / frames,
             missed_substeps=solver.stats.missed - missed0,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
@@ -147,7 +149,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         ))  # fmt: skip
         log(f"  attempt {k + 1}/{attempts}: {wall:.1f} s wall for {out.sim_time:.2f} s "
             f"simulated, {rows[-1]['substeps_per_frame']:.1f} substeps/frame, "
-            f"{rows[-1]['builds_per_frame']:.2f} builds/frame, "
+            f"{rows[-1]['builds_per_frame']:.2f} builds/frame "
+            f"({rows[-1]['partial_builds_per_frame']:.2f} partial), "
             f"{rows[-1]['redos_per_frame']:.2f} substeps run again/frame, fastest particle "
             f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after")
     if profile:
@@ -174,6 +177,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         wall_per_sim_median=statistics.median(w / max(s, 1e-9) for w, s in zip(walls, sims)),
         substeps_per_frame_mean=float(np.mean([r["substeps_per_frame"] for r in rows])),
         builds_per_frame_mean=float(np.mean([r["builds_per_frame"] for r in rows])),
+        partial_builds_per_frame_mean=float(
+            np.mean([r["partial_builds_per_frame"] for r in rows])),
         redos_per_frame_mean=float(np.mean([r["redos_per_frame"] for r in rows])),
         missed_substeps=sum(r["missed_substeps"] for r in rows),
         max_particle_speed_median=statistics.median(r["max_particle_speed"] for r in rows),
@@ -260,7 +265,8 @@ def main(argv=None) -> int:
               f"{r['wall_s_median']:.1f} s (min / median) for {r['sim_s_median']:.2f} s "
               f"simulated = {r['wall_per_sim_median']:.1f}x real time; "
               f"{r['substeps_per_frame_mean']:.1f} substeps/frame, "
-              f"{r['builds_per_frame_mean']:.2f} builds/frame, "
+              f"{r['builds_per_frame_mean']:.2f} builds/frame "
+              f"({r['partial_builds_per_frame_mean']:.2f} partial: only the moved rows), "
               f"{r['redos_per_frame_mean']:.2f} substeps run again/frame; fastest particle "
               f"{r['max_particle_speed_median']:.1f} m/s (median); dropped "
               f"{r['dropped_candidates']}, substeps that may have missed a contact "
