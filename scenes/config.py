@@ -225,26 +225,17 @@ class SettleConfig:
         max_time_per_garment: s of simulation allowed after each drop.
         final_time: s, cap of the final settle (after loading, if any).
         min_time_per_garment: s, always simulated after a drop (it must land first).
-        max_substeps: the most substeps a frame of the pile's making may take where
-            garments fall fast (``SolverConfig.max_substeps``; None: the scene solver's);
-            the retrievals run on the scene's solver as it is.
     """
 
     rest_speed: float = 0.03
     max_time_per_garment: float = 2.0
     min_time_per_garment: float = 0.6
     final_time: float = 2.0
-    # Garments land at ~3 m/s: at a fixed 40 substeps the washer's seed-3 pile settled
-    # with 127 edges through the scarf, with this 14 (seed 0: 0, seed 1: 52).
-    max_substeps: int | None = 200
 
     def __post_init__(self):
         _require(self.rest_speed > 0, "rest_speed must be > 0 m/s")
         _require(0 < self.min_time_per_garment <= self.max_time_per_garment, "bad settle times")
         _require(self.final_time >= 0, "final_time must be >= 0 s")
-        _require(self.max_substeps is None or (isinstance(self.max_substeps, int)
-                                               and 1 <= self.max_substeps <= 1000),
-                 "max_substeps must be None or an int in [1, 1000]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -386,7 +377,13 @@ class SceneConfig:
     judge: JudgeConfig = JudgeConfig()
     support: SupportConfig = SupportConfig()
     settle: SettleConfig = SettleConfig()
-    solver: SolverConfig = SolverConfig()
+    # Piles are made and garments retrieved with as many more substeps as fast garments
+    # need (SolverConfig.max_substeps). Garments land at ~3 m/s: at a fixed 40 substeps
+    # the washer's seed-3 pile settled with 127 edges through the scarf, with the rule 14.
+    # A garment that falls or snaps back in a retrieval does as much: retrievals from the
+    # seed-3 piles left 76 crossing edges in the basket (none before, none with the rule)
+    # and 64 in the sofa (15 before, 18 with it), for 32 % and 16 % more substeps.
+    solver: SolverConfig = SolverConfig(max_substeps=200)
     fixture_friction: float = 0.6
     num_garments: tuple[int, int] = (3, 5)
     categories: tuple[GarmentCategory, ...] = tuple(GarmentCategory)

@@ -338,15 +338,6 @@ def _rejection(config: SceneConfig, pile: Pile) -> str | None:
     return None
 
 
-def _making_solver(config: SceneConfig) -> tg.SolverConfig:
-    """The scene's solver settings for making a pile: as many more substeps as falling
-    garments need (``SettleConfig.max_substeps``, see ``SolverConfig.max_substeps``)."""
-    solver, most = config.solver, config.settle.max_substeps
-    if most is None:
-        return solver
-    return dataclasses.replace(solver, max_substeps=max(solver.substeps, most))
-
-
 def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) -> Pile:
     garments = choose_garments(config, rng, num_garments, resolution)
     fixture = build_fixture(config.fixture, config.fixture_friction)
@@ -362,7 +353,7 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
     loading_record = None
     model = _build_model(garments, drop_fixture)
     state, control = model.state(), model.control()
-    solver = tg.Solver(model, _making_solver(config))
+    solver = tg.Solver(model, config.solver)
     settle = config.settle
     stages = len(garments) + (settle.final_time > 0)
     if progress:
@@ -415,7 +406,7 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
         x = loading.apply(state.positions().astype(np.float64))
         model = _build_model(garments, fixture)
         state, control = model.state(positions=x), model.control()
-        solver = tg.Solver(model, _making_solver(config))
+        solver = tg.Solver(model, config.solver)
         if record is not None:
             record = _Recorder(record_every)
             record(state, control, t, force=True)  # the scene's first sample: turned pile
@@ -437,8 +428,6 @@ def _try_pile(config, rng, *, num_garments, resolution, record_every, progress) 
         record = _Recorder(1)
     if not record.times or record.times[-1] != t:
         record(state, control, t, force=True)
-    if solver.config != config.solver:  # the retrievals run on the scene's own solver
-        solver = tg.Solver(model, config.solver)
     return Pile(
         config=config,
         seed=0,

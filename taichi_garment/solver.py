@@ -199,9 +199,9 @@ class SolverConfig:
     # the contact distance per substep), 17-39 at 60 (0.12), none at 80 (0.09); a glove
     # 31-32 at 40, 0-8 at 80. One Jacobi contact pass stops only part of an approach, so
     # what a layer must not outrun in a substep is a fraction of the contact distance.
-    # Off by default: a retrieval gained no crossings from it (16 against 15 after one,
-    # from a pile of 14) for 15 % more time, and more substeps mean more friction passes,
-    # so outcomes shift; the scenes take it for their drops (SettleConfig.max_substeps).
+    # Off here, so that a frame of the engine costs what ``substeps`` says; the scenes
+    # take it (SceneConfig.solver) for their drops and retrievals, which it kept from
+    # crossing (README "Solver design").
     max_substeps: int | None = None
     substep_travel: float = 0.08
     iterations: int = 1
