@@ -88,9 +88,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
               schedule: str = "auto", resolution_scale: float | None = None,
               contact_margin: float | None = None, built=None) -> dict:
     """Retrievals from the pile of ``seed`` (``built``: what :func:`build_scene` gave for
-    it
-   , else built here), with the pile's solver remade with
-    ``contact_margin`` where given."""
+    it, else built here), with the pile's solver remade with ``contact_margin`` where
+    given."""
     import dataclasses
 
     from scenes.pile import FRAME_DT
