@@ -299,7 +299,7 @@ class Solver:
         # for a substep run again (kernels._redo_margin); builds write it, checks read it.
         self._list_margin = ti.ndarray(ti.f32, shape=1)
         self._list_margin.fill(self.config.contact_margin)
-        self._lists_margin = None  # the same, as the last build left it (None: no build)
+        self._built_margin = None  # m, the same on the host, as the last build left it
         self.stats = ContactStats()
         # m: each garment's typical (median) self-contact distance, what its particles may
         # travel a fraction of per substep (SolverConfig.max_substeps). Not the smallest:
@@ -564,7 +564,7 @@ class Solver:
         m = self.model
         if margin is None:
             margin = self.config.contact_margin
-        partial = partial and margin == self._lists_margin
+        partial = partial and margin == self._built_margin
         while True:
             self._build(
                 x, self._x_build, m.rest_d, m.radius_d, m.garment_d, control.enabled_d,
@@ -574,7 +574,7 @@ class Solver:
                 self._boxes, self._list_margin, 2.0 * m.max_contact_radius, margin,
                 int(partial),
             )  # fmt: skip
-            self._lists_margin = margin
+            self._built_margin = margin
             longest = int(self._longest.to_numpy()[0])
             self.stats.longest_list = max(self.stats.longest_list, longest)
             if longest <= self._nbr.shape[1]:
