@@ -179,10 +179,9 @@ def _brute_force_partners(model, x, margin):
     return [set(np.flatnonzero(row)) for row in ok]
 
 
-def test_neighbour_lists_hold_exactly_the_pairs_in_reach_from_both_ends(ti_cpu):
-    # A coarse and a fine sheet crumpled into each other: each pair is found once, by its
-    # particle of larger radius, and added to the other's list (kernels._owns); the lists
-    # must equal the rule's pairs, row by row, sorted.
+def _crumpled_coarse_and_fine_sheets_listed():
+    """(model, state, control, solver) of a coarse and a fine sheet crumpled into each
+    other, with the solver's neighbour lists built once (a full build)."""
     rng = np.random.default_rng(1)
     b = tg.ModelBuilder()
     for n, size in ((9, 0.24), (14, 0.12)):
@@ -193,6 +192,14 @@ def test_neighbour_lists_hold_exactly_the_pairs_in_reach_from_both_ends(ti_cpu):
     solver = Solver(model)
     control.sync()  # the enabled flags the build reads
     solver._build_neighbors(state.x, control)
+    return model, state, control, solver
+
+
+def test_neighbour_lists_hold_exactly_the_pairs_in_reach_from_both_ends(ti_cpu):
+    # A coarse and a fine sheet crumpled into each other: each pair is found once, by its
+    # particle of larger radius, and added to the other's list (kernels._owns); the lists
+    # must equal the rule's pairs, row by row, sorted.
+    model, state, control, solver = _crumpled_coarse_and_fine_sheets_listed()
     counts, rows = solver._nbr_count.to_numpy(), solver._nbr.to_numpy()
     expected = _brute_force_partners(model, state.positions().astype(np.float64),
                                      solver.config.contact_margin)
@@ -207,16 +214,7 @@ def test_a_partial_build_remakes_the_moved_rows_and_lists_what_a_full_build_does
     # (more than the kept drift, less than its reach), the coarse one stays: a partial
     # build makes only the fine sheet's rows anew, and every row must hold exactly the
     # rule's pairs at the new positions, as a full build's would.
-    rng = np.random.default_rng(1)
-    b = tg.ModelBuilder()
-    for n, size in ((9, 0.24), (14, 0.12)):
-        v, f = grid_cloth(n, size)
-        b.add_cloth(v * 0.5 + rng.normal(0, 0.01, v.shape) + (0, 0, 0.1), f, rest_vertices=v)
-    model = b.finalize()
-    state, control = model.state(), model.control()
-    solver = Solver(model)
-    control.sync()
-    solver._build_neighbors(state.x, control)
+    model, state, control, solver = _crumpled_coarse_and_fine_sheets_listed()
     x = state.positions()
     fine = model.garment_slice(1)
     x[fine] += np.float32(0.008) * np.array([0.6, 0.0, -0.8], np.float32)
