@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from taichi_garment.diagnostics import mesh_edges
 from taichi_garment.geometry.sheet import grid_cloth
 
 __all__ = ["grid_cloth", "stack_metrics"]
@@ -38,8 +39,7 @@ def max_edge_stretch(sheets: list[np.ndarray], triangles: np.ndarray, rest: np.n
     Every sheet is a copy of the mesh ``triangles`` (F,3) with rest vertices ``rest`` (V,3) m;
     0.1 means some edge is 10 % longer than at rest (how stiff the cloth behaved).
     """
-    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = mesh_edges(triangles)
     l0 = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
     worst = 0.0
     for x in sheets:

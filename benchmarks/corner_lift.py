@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import grid_cloth  # noqa: E402
+from _common import grid_cloth, max_edge_stretch  # noqa: E402
 
 FRAME_DT = 1.0 / 60.0
 FRAMES = 150
@@ -47,7 +47,6 @@ def _mesh(case: str):
 
 def run_case(case: str, variant: str) -> dict:
     import taichi_garment as tg
-    from taichi_garment.diagnostics import mesh_edges
 
     v, f, material = _mesh(case)
     config = tg.SolverConfig(long_range_attachments=variant == "default")
@@ -56,8 +55,6 @@ def run_case(case: str, variant: str) -> dict:
     model = b.finalize()
     state, control = model.state(), model.control()
     solver = tg.Solver(model, config)
-    edges = mesh_edges(f)
-    rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     top = int(np.argmax(np.linalg.norm(v[:, :2] - v[:, :2].mean(axis=0), axis=1)))
     gripper = control.add_gripper(speed=SPEED)
     control.grasp(gripper, state, v[top], radius=1e-3)
@@ -66,11 +63,10 @@ def run_case(case: str, variant: str) -> dict:
     start = time.perf_counter()
     for _ in range(FRAMES):
         solver.step(state, state, control, FRAME_DT)
-        x = state.positions()
-        strain = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1) / rest - 1.0
-        peak = max(peak, float(strain.max()))
+        strain = max_edge_stretch([state.positions()], f, v)
+        peak = max(peak, strain)
     return dict(case=case, variant=variant, particles=model.num_particles,
-                peak_strain=peak, final_strain=float(strain.max()),
+                peak_strain=peak, final_strain=strain,
                 wall_s=time.perf_counter() - start)  # fmt: skip
 
 
@@ -103,7 +99,7 @@ def main(argv=None) -> int:
         return 0
     for r in rows:
         ratio = r.get("peak_ratio_to_default")
-        print(f"{r['case']:11s} {r['variant']:9s} {r['particles']:5d} particles: peak strain "
+        print(f"{r['case']:11s} {r['variant']:10s} {r['particles']:5d} particles: peak strain "
               f"{r['peak_strain']:6.1%}" + (f" ({ratio:.2f}x default)" if ratio else "")
               + f", at the end {r['final_strain']:6.1%}"
               + ("   over the 5 % bound" if r["variant"] == "default"
