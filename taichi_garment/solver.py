@@ -299,7 +299,9 @@ class Solver:
         # for a substep run again (kernels._redo_margin); builds write it, checks read it.
         self._list_margin = ti.ndarray(ti.f32, shape=1)
         self._list_margin.fill(self.config.contact_margin)
-        self._built_margin = None  # m, the same on the host, as the last build left it
+        # m, the same on the host, as the last build of _build_neighbors left it (what
+        # decides whether a build may be partial); SERIAL's in-launch builds keep their own.
+        self._built_margin = None
         self.stats = ContactStats()
         # m: each garment's typical (median) self-contact distance, what its particles may
         # travel a fraction of per substep (SolverConfig.max_substeps). Not the smallest:
