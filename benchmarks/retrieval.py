@@ -16,8 +16,9 @@ substeps run again per frame (their lists were not valid for the positions their
 passes read), dropped contact candidates, substeps that may have missed a contact
 (``ContactStats.missed``), the fastest particle of each attempt (m/s, at frame ends: what
 a neighbour-list rebuild rule has to follow), edge-triangle crossings
-(diagnostics.model_crossings) in the settled pile and after each attempt, and with
-``--profile`` the share of kernel time per
+(diagnostics.model_crossings) in the settled pile and after each attempt, the frames
+the crossing guard ran again because they made one (``SolverConfig.crossing_guard``,
+``ContactStats.crossing_reruns``), and with ``--profile`` the share of kernel time per
 group (Taichi's kernel profiler; its per-launch timing adds a few percent to the wall times)
 with the kernel time of one substep and of one neighbour-list build.
 With several ``--schedules`` (:class:`taichi_garment.SpringSchedule`) or
@@ -55,7 +56,7 @@ def _kernel_ms() -> dict[str, float]:
         name = record.name
         group = next(
             (g for g in ("substep", "step_frame_serial", "build_neighbors", "lists_excess",
-                         "measure_particles")
+                         "measure_particles", "flag_crossings")
              if name.startswith(g)), "other (copies, camera)",
         )  # fmt: skip
         totals[group] = totals.get(group, 0.0) + record.kernel_time
@@ -121,6 +122,7 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
         env.restore(snap)
         builds0, partials0 = solver.neighbor_builds, solver.stats.partial_builds
         redos0, missed0 = solver.stats.redos, solver.stats.missed
+        reruns0, kept0 = solver.stats.crossing_reruns, solver.stats.crossings_kept
         substeps0 = solver.substep_count
         peak[0] = 0.0
         env.on_frame = track_speed
@@ -140,6 +142,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             partial_builds_per_frame=(solver.stats.partial_builds - partials0) / frames,
             redos_per_frame=(solver.stats.redos - redos0) / frames,
             missed_substeps=solver.stats.missed - missed0,
+            crossing_reruns=solver.stats.crossing_reruns - reruns0,
+            crossings_kept=solver.stats.crossings_kept - kept0,
             dropped=solver.neighbor_overflow(), crossings_after=after.count,
             max_particle_speed=peak[0],
             # the end state bit for bit (positions and velocities), to compare runs by
@@ -151,7 +155,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             f"{rows[-1]['builds_per_frame']:.2f} builds/frame "
             f"({rows[-1]['partial_builds_per_frame']:.2f} partial), "
             f"{rows[-1]['redos_per_frame']:.2f} substeps run again/frame, fastest particle "
-            f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after")
+            f"{peak[0]:.1f} m/s, {out.reason.value}, {after.count} crossings after, "
+            f"{rows[-1]['crossing_reruns']} frames run again for a crossing")
     if profile:
         ms = _kernel_ms()
         whole = sum(ms.values()) or 1.0
@@ -180,6 +185,8 @@ def run_scene(scene: str, seed: int, attempts: int, profile: bool, log, *,
             np.mean([r["partial_builds_per_frame"] for r in rows])),
         redos_per_frame_mean=float(np.mean([r["redos_per_frame"] for r in rows])),
         missed_substeps=sum(r["missed_substeps"] for r in rows),
+        crossing_reruns=[r["crossing_reruns"] for r in rows],
+        crossings_kept=[r["crossings_kept"] for r in rows],
         max_particle_speed_median=statistics.median(r["max_particle_speed"] for r in rows),
         dropped_candidates=max(r["dropped"] for r in rows),
         longest_neighbor_list=solver.stats.longest_list,
@@ -271,7 +278,8 @@ def main(argv=None) -> int:
               f"{r['dropped_candidates']}, substeps that may have missed a contact "
               f"{r['missed_substeps']}; crossings {r['crossings_before']} settled "
               f"({r['crossings_between_garments_before']} between garments), after "
-              f"{r['crossings_after']}")
+              f"{r['crossings_after']}; frames run again for a crossing "
+              f"{r['crossing_reruns']} (crossing edges kept {r['crossings_kept']})")
         if r["kernel_time_share"]:
             print("        kernel time: " + ", ".join(
                 f"{k} {v:.0%}" for k, v in r["kernel_time_share"].items())

@@ -364,7 +364,8 @@ class SceneConfig:
     triangles (:func:`taichi_garment.diagnostics.model_crossings`) is redrawn, as is one
     with a garment outside the region (``max_outside_fraction``); None turns the check off.
     Garments threaded through each other would be dragged out together by any retrieval.
-    Self-crossings within a garment are not counted: they entangle no two garments.
+    Self-crossings within a garment are not counted: they entangle no two garments. (The
+    scenes' solver keeps frames from making either kind: ``SolverConfig.crossing_guard``.)
     """
 
     name: str
@@ -383,7 +384,11 @@ class SceneConfig:
     # A garment that falls or snaps back in a retrieval does as much: retrievals from the
     # seed-3 piles left 76 crossing edges in the basket (none before, none with the rule)
     # and 64 in the sofa (15 before, 18 with it), for 32 % and 16 % more substeps.
-    solver: SolverConfig = SolverConfig(max_substeps=200)
+    # What the rule does not catch, layers pressed through each other at low speed (the
+    # washer's seed-1 pile, turned into the drum, ended with 52 edges through the
+    # underpants, its seed-3 pile with 14), the crossing guard does: a frame that made a
+    # crossing is run again with more substeps (0 and 0 after 26 and 1 such frames).
+    solver: SolverConfig = SolverConfig(max_substeps=200, crossing_guard=True)
     fixture_friction: float = 0.6
     num_garments: tuple[int, int] = (3, 5)
     categories: tuple[GarmentCategory, ...] = tuple(GarmentCategory)

@@ -128,7 +128,12 @@ class State:
         self.model = model
         n = model.num_particles
         self.x = ti.ndarray(ti.math.vec3, shape=n)
+        """3D positions of particles [m], shape (particle_count,)"""
         self.v = ti.ndarray(ti.math.vec3, shape=n)
+        """3D velocities of particles [m/s], shape (particle_count,)"""
+        self.version = 0
+        """Counts the writes from the host (set_positions, set_velocities, assign): a
+        Solver's caches of this State hold while it is unchanged."""
         self.set_positions(positions)
         self.set_velocities(np.zeros((n, 3)))
 
@@ -142,14 +147,17 @@ class State:
 
     def set_positions(self, positions) -> None:
         self.x.from_numpy(self._checked(positions, "positions"))
+        self.version += 1
 
     def set_velocities(self, velocities) -> None:
         self.v.from_numpy(self._checked(velocities, "velocities"))
+        self.version += 1
 
     def assign(self, other: State) -> None:
         """Copy another State of the same model into this one."""
         self.x.copy_from(other.x)
         self.v.copy_from(other.v)
+        self.version += 1
 
     def _checked(self, a, what: str) -> np.ndarray:
         a = np.asarray(a, dtype=np.float32)

@@ -38,6 +38,7 @@ import taichi as ti
 
 from taichi_garment import kernels
 from taichi_garment.builder import ModelData
+from taichi_garment.crossing_guard import CrossingFlags
 from taichi_garment.model import MAX_GRIPPERS, Control, Model, State, _ndarray
 
 
@@ -156,6 +157,10 @@ class SpringSchedule(enum.Enum):
     SERIAL = "serial"
 
 
+#: Runs of one frame at most under SolverConfig.crossing_guard: as it is, then as 2 and
+#: as 4 frames of a half and a quarter of its time (twice and four times the substeps).
+CROSSING_RUNS = 3
+
 #: Particles below which AUTO runs a CPU Solver on one thread (SpringSchedule.SERIAL).
 SERIAL_MAX_PARTICLES = 2000
 
@@ -185,6 +190,11 @@ class SolverConfig:
         max_speed: m/s; a faster particle raises :class:`SimulationDiverged`.
         check_divergence: measure NaN and speed after every frame (one small readback).
         spring_schedule: :class:`SpringSchedule` (or its value as a string).
+        crossing_guard: after every frame, find the mesh edges passing through triangles
+            (the exact test of :mod:`taichi_garment.diagnostics`, on the device: a few
+            ms for a 6k-particle pile); a frame that made one that did not before is
+            undone and run again with twice, then four times the substeps (see
+            :data:`CROSSING_RUNS`).
     """
 
     # 40 x 1, not 10 x 2 (Macklin et al.'s small steps): at 10 x 2 each of the 9 garment
@@ -213,6 +223,7 @@ class SolverConfig:
     max_speed: float = 40.0
     check_divergence: bool = True
     spring_schedule: SpringSchedule = SpringSchedule.AUTO
+    crossing_guard: bool = False
 
     def __post_init__(self):
         try:
@@ -314,6 +325,13 @@ class Solver:
         self.substep_count = 0
         """Substeps run since the Solver was made (each frame at least ``substeps``)."""
         self._built_for = None
+        self._crossings = None  # SolverConfig.crossing_guard: the edges' flags
+        self._crossings_for = None  # the (state, version, control, enabled) they are of
+        if self.config.crossing_guard:
+            self._crossings = CrossingFlags(model.data.rest_positions, model.data.triangles)
+            self._frame_x = ti.ndarray(ti.math.vec3, shape=n)
+            self._frame_v = ti.ndarray(ti.math.vec3, shape=n)
+            self._frame_contacts = ti.ndarray(ti.i32, shape=(2, n))
         self._substep_partitioned = _Launcher(kernels.substep_partitioned)
         self._substep_colored = _Launcher(kernels.substep_colored)
         self._lists_excess = _Launcher(kernels.lists_excess)
@@ -370,6 +388,68 @@ class Solver:
                 raise ValueError(f"{what} belongs to another Model than this Solver's")
         if state_out is not state_in:
             state_out.assign(state_in)
+        if self._crossings is None:
+            self._run_frame(state_out, control, dt)
+        else:
+            self._run_guarded_frame(state_out, control, dt)
+        self.step_count += 1
+        if self.config.check_divergence:
+            self._check_divergence(state_out, control)
+
+    def _run_guarded_frame(self, state: State, control: Control, dt: float) -> None:
+        """The frame of :meth:`_run_frame` under SolverConfig.crossing_guard: where it made
+        a mesh edge pass through a triangle that did not before, it is undone and run
+        again as 2, then 4 frames of dt / 2 and dt / 4 (twice and four times the
+        substeps); the last run is kept whatever it gives (``stats.crossings_kept``)."""
+        flags = self._crossings
+        key = (id(state), state.version, id(control), control.enabled_version)
+        if self._crossings_for != key:  # set from outside since: flag where it starts
+            control.sync()
+            flags.update(state.x, control.enabled_d)
+            flags.keep()
+        start = self._save_frame(state, control)
+        for run in range(CROSSING_RUNS):
+            pieces = 1 << run
+            for _ in range(pieces):
+                self._run_frame(state, control, dt / pieces)
+            new = flags.update(state.x, control.enabled_d)
+            if new == 0:
+                break
+            if run + 1 == CROSSING_RUNS:
+                if self.stats.crossings_kept == 0:
+                    warnings.warn(
+                        f"cloth contact: a frame made {new} mesh edges pass through "
+                        f"triangles even at {pieces}x its substeps; kept (Solver.stats."
+                        "crossings_kept counts such edges)", RuntimeWarning, stacklevel=3,
+                    )  # fmt: skip
+                self.stats.crossings_kept += new
+                break
+            self.stats.crossing_reruns += 1
+            self._restore_frame(start, state, control)
+        flags.keep()
+        self._crossings_for = (id(state), state.version, id(control), control.enabled_version)
+
+    def _save_frame(self, state: State, control: Control):
+        """What :meth:`_restore_frame` needs to run a frame again from here: positions,
+        velocities and contact counts (device copies) and the grippers' motion."""
+        self._frame_x.copy_from(state.x)
+        self._frame_v.copy_from(state.v)
+        self._frame_contacts.copy_from(self._contacts)
+        grippers = [(g.position.copy(), [w.copy() for w in g.waypoints]) for g in control.grippers]
+        return grippers, self._read, self._counts_of
+
+    def _restore_frame(self, saved, state: State, control: Control) -> None:
+        grippers, self._read, self._counts_of = saved
+        state.x.copy_from(self._frame_x)
+        state.v.copy_from(self._frame_v)
+        self._contacts.copy_from(self._frame_contacts)
+        for g, (position, waypoints) in zip(control.grippers, grippers):
+            g.position, g.waypoints[:] = position.copy(), [w.copy() for w in waypoints]
+        self._built_for = None  # built for positions of the run undone
+
+    def _run_frame(self, state_out: State, control: Control, dt: float) -> None:
+        """Advance ``state_out`` by one frame of ``dt`` s (the body of :meth:`step`)."""
+        model = self.model
         cfg = self.config
         control.sync()
         handles = control.advance(dt)
@@ -399,9 +479,6 @@ class Solver:
         step_frame = (self._step_serial if self.schedule is SpringSchedule.SERIAL
                       else self._step_substeps)
         step_frame(x, v, control, tether, contact_from, substeps, h, key)
-        self.step_count += 1
-        if cfg.check_divergence:
-            self._check_divergence(state_out, control)
 
     def _frame_substeps(self, state: State, control: Control, handles: np.ndarray,
                         dt: float) -> int:
@@ -687,6 +764,8 @@ class ContactStats:
     redos: int = 0
     widened: int = 0
     missed: int = 0
+    crossing_reruns: int = 0
+    crossings_kept: int = 0
 
 
 def _grown(needed: int) -> int:

@@ -440,3 +440,62 @@ def test_a_grasp_never_snaps_a_stretched_garment_back(ti_cpu):
     far = control.tether >= 0
     anchor = x[control.tether[far]]
     assert np.all(control.tether_length[far] >= np.linalg.norm(x[far] - anchor, axis=1) - 1e-6)
+
+
+def test_device_crossing_flags_are_the_exact_counts_edges(ti_cpu):
+    # Two sheets crumpled into each other (crossing often), then with one disabled.
+    from taichi_garment.crossing_guard import CrossingFlags
+
+    rng = np.random.default_rng(2)
+    b = tg.ModelBuilder()
+    for n, size in ((9, 0.24), (14, 0.12)):
+        v, f = grid_cloth(n, size)
+        b.add_cloth(v * 0.5 + rng.normal(0, 0.01, v.shape), f, rest_vertices=v)
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    flags = CrossingFlags(model.data.rest_positions, model.data.triangles)
+    for enabled in ([True, True], [True, False]):
+        control.set_garment_enabled(1, enabled[1])
+        control.sync()
+        exact = model_crossings(model, state.positions(), control.garment_enabled)
+        assert exact.count > 0
+        assert flags.update(state.x, control.enabled_d) == exact.count  # none kept before
+        assert flags.crossing().tolist() == exact.edges.tolist()
+    flags.keep()
+    assert flags.update(state.x, control.enabled_d) == 0  # no new ones since the keep
+
+
+def _sheet_thrown_through_a_sheet(speed, guard):
+    """(positions, solver) after a small sheet thrown down at ``speed`` m/s onto a larger
+    one lying on the floor, 10 frames at 10 substeps."""
+    b = tg.ModelBuilder()
+    b.add_cloth(*grid_cloth(10, 0.2, origin=(-0.1, -0.1, 0.02)))
+    b.add_cloth(*grid_cloth(8, 0.12, origin=(-0.06, -0.06, 0.08)))
+    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
+    model = b.finalize()
+    state, control = model.state(), model.control()
+    v = state.velocities()
+    v[model.garment_slice(1), 2] = -speed
+    state.set_velocities(v)
+    solver = Solver(model, SolverConfig(substeps=10, crossing_guard=guard))
+    run(solver, state, control, 10)
+    return state.positions(), solver
+
+
+def test_the_crossing_guard_runs_a_frame_that_crossed_again_with_more_substeps(ti_cpu):
+    # At 30 m/s a substep of 1/600 s carries the sheet 5 cm, through the other.
+    x, solver = _sheet_thrown_through_a_sheet(30.0, guard=False)
+    assert model_crossings(solver.model, x).count > 20
+    x, solver = _sheet_thrown_through_a_sheet(30.0, guard=True)
+    assert model_crossings(solver.model, x).count == 0
+    assert solver.stats.crossing_reruns >= 1 and solver.stats.crossings_kept == 0
+    assert solver.substep_count > 100  # the frames run again took 2x or 4x the substeps
+    again, _ = _sheet_thrown_through_a_sheet(30.0, guard=True)
+    np.testing.assert_array_equal(again, x)  # reruns replay identically
+
+
+def test_the_crossing_guard_changes_nothing_where_nothing_crosses(ti_cpu):
+    x, solver = _sheet_thrown_through_a_sheet(3.0, guard=True)
+    assert solver.stats.crossing_reruns == 0
+    plain, _ = _sheet_thrown_through_a_sheet(3.0, guard=False)
+    np.testing.assert_array_equal(x, plain)
