@@ -2,18 +2,18 @@
 
 The solver's crossing guard (``SolverConfig.crossing_guard``) runs again, with more
 substeps, a frame that made an edge pass through a triangle; this module finds such
-edges fast enough to look after every frame (a few ms for a 6k-particle pile, where
-:func:`taichi_garment.diagnostics.count_crossings` takes ~0.7 s). The test is that one:
-an edge PQ crosses triangle ABC, sharing no vertex with it, when P and Q lie strictly on
-opposite sides of ABC's plane and the line PQ passes strictly inside ABC, in float64 from
-the float32 positions; an edge or triangle with a disabled particle takes no part.
+edges fast enough to look after every frame (~17 ms for a 6k-particle pile on 2 cores,
+where :func:`taichi_garment.diagnostics.count_crossings` takes ~0.7 s). The test is that
+one: an edge PQ crosses triangle ABC, sharing no vertex with it, when P and Q lie strictly
+on opposite sides of ABC's plane and the line PQ passes strictly inside ABC, in float64
+from the float32 positions; an edge or triangle with a disabled particle takes no part.
 
-Candidates come from a hash grid of the triangles' centroids, of cells as wide as the
-longest half edge plus the widest triangle's radius about its centroid: an edge can pierce
-a triangle only if its midpoint is within its half length plus that radius of the
-centroid, so the cells around the midpoint's hold every triangle it may cross. The grid is
-built by a serial counting sort, so its buckets list triangles in index order, and a
-flag is a pure function of the positions: the same positions, the same flags.
+Candidates come from a hash grid of cells about as wide as the typical rest edge: each
+triangle is listed in every cell its bounding box overlaps, and each edge tests the
+triangles listed in the cells its own box overlaps whose boxes overlap it (an edge through
+a triangle meets it at a point inside both boxes, so they share a cell). The grid is built
+by a serial counting sort, so its buckets list triangles in index order, and a flag is a
+pure function of the positions: the same positions, the same flags.
 """
 
 import math
@@ -26,8 +26,20 @@ from taichi_garment.diagnostics import mesh_edges
 from taichi_garment.kernels import IArr, IVec2Arr, Vec3Arr, Vec3Arr2
 from taichi_garment.model import _ndarray
 
-dvec3 = ti.types.vector(3, ti.f64)
 IVec3Arr = ti.types.ndarray(dtype=ti.math.ivec3, ndim=1)
+#: Cells a triangle's box may span to be listed in them; a larger one (stretched to many
+#: times the typical edge) goes into a short list that every edge tests.
+MAX_TRIANGLE_CELLS = 512
+#: m: a particle farther from the origin takes no part (a diverged state, which the
+#: solver's divergence check reports after the frame; NaN fails the test too).
+MAX_COORDINATE = 1e3
+
+
+@ti.func
+def _testable(p):
+    """Whether point p (m) is finite and within MAX_COORDINATE of the origin."""
+    return ti.abs(p[0]) < MAX_COORDINATE and ti.abs(p[1]) < MAX_COORDINATE and (
+        ti.abs(p[2]) < MAX_COORDINATE)
 
 
 @ti.func
@@ -45,6 +57,21 @@ def _pierces(p, q, a, b, c):
         o2 = _orient(p, q, b, c)
         o3 = _orient(p, q, c, a)
         result = (o1 > 0.0 and o2 > 0.0 and o3 > 0.0) or (o1 < 0.0 and o2 < 0.0 and o3 < 0.0)
+    return result
+
+
+@ti.func
+def _edge_pierces(p, q, lo, hi, i, j, v, t_lo, t_hi, x: ti.template()):
+    """Whether edge ij (float64 ends p, q; box lo, hi m) passes through triangle v
+    (ivec3; box t_lo, t_hi m): their boxes overlap, they share no vertex, and the exact
+    test says so."""
+    result = False
+    apart = (lo[0] > t_hi[0] or lo[1] > t_hi[1] or lo[2] > t_hi[2]
+             or hi[0] < t_lo[0] or hi[1] < t_lo[1] or hi[2] < t_lo[2])
+    shares = v[0] == i or v[1] == i or v[2] == i or v[0] == j or v[1] == j or v[2] == j
+    if not apart and not shares:
+        result = _pierces(p, q, ti.cast(x[v[0]], ti.f64), ti.cast(x[v[1]], ti.f64),
+                          ti.cast(x[v[2]], ti.f64))
     return result
 
 
@@ -69,6 +96,7 @@ def flag_crossings(
     bucket_items: IArr,
     sorted_boxes: Vec3Arr,
     sorted_triangles: IVec3Arr,
+    oversized: IArr,
     flags: IArr,
     mask: ti.i32,
 ) -> ti.i32:
@@ -82,8 +110,9 @@ def flag_crossings(
     ``entry_start`` (F + 1,), ``entries`` (capacity,) (bucket, triangle),
     ``bucket_start`` (mask + 3,), ``bucket_items`` (capacity,), and the listed
     triangles' boxes and vertices in bucket order, ``sorted_boxes`` (2 capacity,) (lo, hi
-    of each) and
-    ``sorted_triangles`` (capacity,): the edges' scans read contiguous memory.
+    of each) and ``sorted_triangles`` (capacity,), so the edges' scans read contiguous
+    memory; ``oversized`` (F + 1,): how many triangles span more than MAX_TRIANGLE_CELLS
+    cells, then which (every edge tests them).
     """
     for t in range(triangles.shape[0]):
         v = triangles[t]
@@ -92,16 +121,27 @@ def flag_crossings(
         boxes[0, t] = lo
         boxes[1, t] = hi
         count = 0
-        if enabled[v[0]] != 0 and enabled[v[1]] != 0 and enabled[v[2]] != 0:
+        if (enabled[v[0]] != 0 and enabled[v[1]] != 0 and enabled[v[2]] != 0
+                and _testable(lo) and _testable(hi)):
             first, last = _cell_span(lo, hi, inv_cell)
             span = last - first + 1
-            count = span[0] * span[1] * span[2]
+            count = -1  # oversized
+            if (span <= MAX_TRIANGLE_CELLS).all():  # each axis first: no int32 overflow
+                if span[0] * span[1] * span[2] <= MAX_TRIANGLE_CELLS:
+                    count = span[0] * span[1] * span[2]
         entry_start[t + 1] = count
     needed = 0
     ti.loop_config(serialize=True)
-    for t in range(triangles.shape[0]):
-        entry_start[t + 1] += entry_start[t]
-        needed = entry_start[t + 1]
+    for _ in range(1):
+        oversized[0] = 0
+        for t in range(triangles.shape[0]):
+            count = entry_start[t + 1]
+            if count < 0:
+                oversized[0] += 1
+                oversized[oversized[0]] = t
+                count = 0
+            entry_start[t + 1] = entry_start[t] + count
+        needed = entry_start[triangles.shape[0]]
     fits = needed <= entries.shape[0]
     for t in range(triangles.shape[0]):
         if fits and entry_start[t + 1] > entry_start[t]:
@@ -141,29 +181,25 @@ def flag_crossings(
     for e in range(edges.shape[0]):
         i, j = edges[e][0], edges[e][1]
         hit = 0
-        if fits and enabled[i] != 0 and enabled[j] != 0:
-            lo = ti.min(x[i], x[j])
-            hi = ti.max(x[i], x[j])
+        lo = ti.min(x[i], x[j])
+        hi = ti.max(x[i], x[j])
+        if fits and enabled[i] != 0 and enabled[j] != 0 and _testable(lo) and _testable(hi):
             p = ti.cast(x[i], ti.f64)
             q = ti.cast(x[j], ti.f64)
+            for m in range(oversized[0]):
+                t = oversized[m + 1]
+                if _edge_pierces(p, q, lo, hi, i, j, triangles[t], boxes[0, t], boxes[1, t], x):
+                    hit = 1
             first, last = _cell_span(lo, hi, inv_cell)
             for cz in range(first[2], last[2] + 1):
                 for cy in range(first[1], last[1] + 1):
                     for cx in range(first[0], last[0] + 1):
                         b = kernels._bucket(ti.math.ivec3(cx, cy, cz), mask)
                         for k in range(bucket_start[b], bucket_start[b + 1]):
-                            v = sorted_triangles[k]
-                            t_lo = sorted_boxes[2 * k]
-                            t_hi = sorted_boxes[2 * k + 1]
-                            apart = (lo[0] > t_hi[0] or lo[1] > t_hi[1] or lo[2] > t_hi[2]
-                                     or hi[0] < t_lo[0] or hi[1] < t_lo[1] or hi[2] < t_lo[2])
-                            shares = (v[0] == i or v[1] == i or v[2] == i
-                                      or v[0] == j or v[1] == j or v[2] == j)
-                            if hit == 0 and not apart and not shares:
-                                if _pierces(p, q, ti.cast(x[v[0]], ti.f64),
-                                            ti.cast(x[v[1]], ti.f64),
-                                            ti.cast(x[v[2]], ti.f64)):
-                                    hit = 1
+                            if hit == 0 and _edge_pierces(
+                                    p, q, lo, hi, i, j, sorted_triangles[k],
+                                    sorted_boxes[2 * k], sorted_boxes[2 * k + 1], x):
+                                hit = 1
         flags[e] = hit
         if hit != 0 and flags_before[e] == 0:
             new += 1
@@ -205,6 +241,7 @@ class CrossingFlags:
         self._entry_start = ti.ndarray(ti.i32, shape=num_tris + 1)
         self._entry_start.fill(0)
         self._bucket_start = ti.ndarray(ti.i32, shape=buckets + 2)
+        self._oversized = ti.ndarray(ti.i32, shape=num_tris + 1)
         self._grow(8 * num_tris)
 
     def _grow(self, capacity: int) -> None:
@@ -222,7 +259,7 @@ class CrossingFlags:
                 x, enabled, self._edges, self._triangles, self._flags[self._ref],
                 self._inv_cell, self._boxes, self._entry_start, self._entries,
                 self._bucket_start, self._bucket_items, self._sorted_boxes,
-                self._sorted_triangles, self._flags[self._now], self._mask,
+                self._sorted_triangles, self._oversized, self._flags[self._now], self._mask,
             ))  # fmt: skip
             if new >= 0:
                 return new

@@ -463,6 +463,17 @@ def test_device_crossing_flags_are_the_exact_counts_edges(ti_cpu):
         assert flags.crossing().tolist() == exact.edges.tolist()
     flags.keep()
     assert flags.update(state.x, control.enabled_d) == 0  # no new ones since the keep
+    # A vertex pulled 1 m away: its triangles span more cells than any grid lists them
+    # in, and are tested by every edge; a NaN takes its edges and triangles out.
+    x = state.positions()
+    x[5] += 1.0
+    state.set_positions(x)
+    exact = model_crossings(model, x, control.garment_enabled)
+    assert flags.update(state.x, control.enabled_d) >= 0
+    assert flags.crossing().tolist() == exact.edges.tolist()
+    x[5] = np.nan
+    state.set_positions(x)
+    assert flags.update(state.x, control.enabled_d) >= 0
 
 
 def _sheet_thrown_through_a_sheet(speed, guard):
