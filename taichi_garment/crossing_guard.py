@@ -24,6 +24,7 @@ import taichi as ti
 from taichi_garment import kernels
 from taichi_garment.diagnostics import mesh_edges
 from taichi_garment.kernels import IArr, IVec2Arr, Vec3Arr, Vec3Arr2
+from taichi_garment.launch import Launcher
 from taichi_garment.model import _ndarray
 
 IVec3Arr = ti.types.ndarray(dtype=ti.math.ivec3, ndim=1)
@@ -99,6 +100,7 @@ def flag_crossings(
     oversized: IArr,
     flags: IArr,
     mask: ti.i32,
+    serial: ti.template(),
 ) -> ti.i32:
     """Set ``flags[e]`` (E,) to 1 where edge e crosses a triangle, else 0, and return how
     many edges cross now that did not in ``flags_before`` (E,); or, where the grid needs
@@ -112,8 +114,11 @@ def flag_crossings(
     triangles' boxes and vertices in bucket order, ``sorted_boxes`` (2 capacity,) (lo, hi
     of each) and ``sorted_triangles`` (capacity,), so the edges' scans read contiguous
     memory; ``oversized`` (F + 1,): how many triangles span more than MAX_TRIANGLE_CELLS
-    cells, then which (every edge tests them).
+    cells, then which (every edge tests them). ``serial``: every loop on the calling
+    thread (for a Solver of SpringSchedule.SERIAL: waking the thread pool for a small
+    model's loops cost more than they do, and slowed the frame launch after them).
     """
+    ti.loop_config(serialize=serial)
     for t in range(triangles.shape[0]):
         v = triangles[t]
         lo = ti.min(x[v[0]], x[v[1]], x[v[2]])
@@ -143,6 +148,7 @@ def flag_crossings(
             entry_start[t + 1] = entry_start[t] + count
         needed = entry_start[triangles.shape[0]]
     fits = needed <= entries.shape[0]
+    ti.loop_config(serialize=serial)
     for t in range(triangles.shape[0]):
         if fits and entry_start[t + 1] > entry_start[t]:
             first, last = _cell_span(boxes[0, t], boxes[1, t], inv_cell)
@@ -171,6 +177,7 @@ def flag_crossings(
             b = entries[k][0]  # bucket_start[b + 1] is the next free slot of bucket b
             bucket_items[bucket_start[b + 1]] = entries[k][1]
             bucket_start[b + 1] += 1
+    ti.loop_config(serialize=serial)
     for k in range(needed):
         if fits:
             t = bucket_items[k]
@@ -178,6 +185,7 @@ def flag_crossings(
             sorted_boxes[2 * k + 1] = boxes[1, t]
             sorted_triangles[k] = triangles[t]
     new = 0
+    ti.loop_config(serialize=serial)
     for e in range(edges.shape[0]):
         i, j = edges[e][0], edges[e][1]
         hit = 0
@@ -216,11 +224,14 @@ class CrossingFlags:
     Before any ``keep``, no edge counts as crossing.
     """
 
-    def __init__(self, rest_positions: np.ndarray, triangles: np.ndarray):
+    def __init__(self, rest_positions: np.ndarray, triangles: np.ndarray, *,
+                 serial: bool = False):
         triangles = np.asarray(triangles, np.int64)
         edges = mesh_edges(triangles)
         self.edges = edges
         """(E,2) particle indices of the mesh edges (low first), one per flag."""
+        self._serial = bool(serial)  # see flag_crossings
+        self._flag = Launcher(flag_crossings)
         rest = np.asarray(rest_positions, np.float64)
         lengths = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
         # Cells of about the typical edge: a triangle's box spans a few, and a cell lists
@@ -255,11 +266,12 @@ class CrossingFlags:
         ``enabled`` (N,) i32 ndarray; return how many cross that did not at the last keep."""
         self._now = 1 - self._ref
         while True:
-            new = int(flag_crossings(
+            new = int(self._flag(
                 x, enabled, self._edges, self._triangles, self._flags[self._ref],
                 self._inv_cell, self._boxes, self._entry_start, self._entries,
                 self._bucket_start, self._bucket_items, self._sorted_boxes,
                 self._sorted_triangles, self._oversized, self._flags[self._now], self._mask,
+                self._serial,
             ))  # fmt: skip
             if new >= 0:
                 return new

@@ -1182,6 +1182,22 @@ def undo_substep(x: Vec3Arr, v: Vec3Arr, x_prev: Vec3Arr, v_start: Vec3Arr):
 
 
 @ti.kernel
+def copy_frame(
+    x: Vec3Arr, v: Vec3Arr, contacts: IArr2, x_out: Vec3Arr, v_out: Vec3Arr,
+    contacts_out: IArr2, serial: ti.template(),
+):
+    """Copy positions (m), velocities (m/s) and the contact counts (2, N) into the *_out
+    arrays, in one launch (the crossing guard's frame start; see solver.Solver);
+    ``serial``: on the calling thread (SpringSchedule.SERIAL)."""
+    ti.loop_config(serialize=serial)
+    for i in range(x.shape[0]):
+        x_out[i] = x[i]
+        v_out[i] = v[i]
+        contacts_out[0, i] = contacts[0, i]
+        contacts_out[1, i] = contacts[1, i]
+
+
+@ti.kernel
 def step_frame_serial(
     iterations: ti.template(),
     contact_from: ti.template(),

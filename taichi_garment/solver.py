@@ -39,88 +39,8 @@ import taichi as ti
 from taichi_garment import kernels
 from taichi_garment.builder import ModelData
 from taichi_garment.crossing_guard import CrossingFlags
+from taichi_garment.launch import Launcher
 from taichi_garment.model import MAX_GRIPPERS, Control, Model, State, _ndarray
-
-
-class _Launcher:
-    """Calls one Taichi kernel again and again with arguments of unchanging types.
-
-    Taichi's ``kernel(*args)`` finds the compiled instance by inspecting every argument,
-    then dispatches each through a chain of type checks into the launch context: ~0.35
-    ms for a substep's ~40 arguments, as long as the whole substep of a 900-particle
-    pile. Template arguments and argument types are fixed per Solver, so after the first
-    call this keeps the compiled instance and which slot takes which kind of value, and
-    writes the values straight into a new context (Taichi consumes one per launch). If
-    Taichi's internals differ from 1.7's, it keeps to the plain call.
-    """
-
-    def __init__(self, kernel):
-        self.kernel = kernel
-        self._compiled = None
-        self._plain = False
-
-    def __call__(self, *args):
-        if self._compiled is not None:
-            return self._launch(args)
-        result = self.kernel(*args)
-        if not self._plain:
-            try:
-                self._prepare(args)
-            except Exception:  # another Taichi: the plain call from now on
-                self._compiled, self._plain = None, True
-        return result
-
-    def _prepare(self, args) -> None:
-        from taichi.lang._ndarray import Ndarray
-        from taichi.types import primitive_types
-
-        primal = self.kernel._primal
-        self._primal = primal
-        compiled = primal.compiled_kernels[primal.ensure_compiled(*args)]
-        runtime = ti.lang.impl.get_runtime()
-        self._prog, self._sync = runtime.prog, runtime.sync
-        arrays, floats, ints, templates = [], [], [], []
-        slot = 0
-        for pos, (meta, value) in enumerate(zip(primal.arguments, args)):
-            needed = meta.annotation
-            if isinstance(needed, ti.template):
-                templates.append(pos)
-                continue
-            if id(needed) in primitive_types.real_type_ids:
-                floats.append((slot, pos))
-            elif id(needed) in (id(primitive_types.i32), id(primitive_types.i64)):
-                ints.append((slot, pos))
-            elif isinstance(value, Ndarray) and value.grad is None:
-                arrays.append((slot, pos))
-            else:
-                raise TypeError("an argument the cached launch does not handle")
-            slot += 1
-        self._arrays, self._floats, self._ints = arrays, floats, ints
-        self._templates = [(pos, args[pos]) for pos in templates]
-        self._ret = primal.return_type
-        self._data = self._prog.compile_kernel(
-            self._prog.config(), self._prog.get_device_caps(), compiled
-        )
-        self._compiled = compiled
-
-    def _launch(self, args):
-        if ti.lang.impl.get_runtime().prog is not self._prog or any(
-            args[pos] is not value and args[pos] != value for pos, value in self._templates
-        ):  # a new Taichi runtime, or another compiled instance: start again
-            self._compiled = None
-            return self(*args)
-        ctx = self._compiled.make_launch_context()  # one per launch: Taichi consumes it
-        for slot, pos in self._arrays:
-            ctx.set_arg_ndarray((slot,), args[pos].arr)
-        for slot, pos in self._floats:
-            ctx.set_arg_float((slot,), float(args[pos]))
-        for slot, pos in self._ints:
-            ctx.set_arg_int((slot,), int(args[pos]))
-        self._prog.launch_kernel(self._data, ctx)
-        if self._ret is None:
-            return None
-        self._sync()
-        return self._primal.construct_kernel_ret(ctx, self._ret[0], (0,))
 
 
 class SimulationDiverged(RuntimeError):
@@ -159,6 +79,8 @@ class SpringSchedule(enum.Enum):
 
 #: Runs of one frame at most under SolverConfig.crossing_guard: as it is, then as 2 and
 #: as 4 frames of a half and a quarter of its time (twice and four times the substeps).
+#: The sofa's seed-3 pile needed no third run in any of its 63 frames run again; a sheet
+#: thrown at 30 m/s through another at 10 substeps did (tests/test_contact_safety.py).
 CROSSING_RUNS = 3
 
 #: Particles below which AUTO runs a CPU Solver on one thread (SpringSchedule.SERIAL).
@@ -327,19 +249,15 @@ class Solver:
         self._built_for = None
         self._crossings = None  # SolverConfig.crossing_guard: the edges' flags
         self._crossings_for = None  # the (state, version, control, enabled) they are of
-        if self.config.crossing_guard:
-            self._crossings = CrossingFlags(model.data.rest_positions, model.data.triangles)
-            self._frame_x = ti.ndarray(ti.math.vec3, shape=n)
-            self._frame_v = ti.ndarray(ti.math.vec3, shape=n)
-            self._frame_contacts = ti.ndarray(ti.i32, shape=(2, n))
-        self._substep_partitioned = _Launcher(kernels.substep_partitioned)
-        self._substep_colored = _Launcher(kernels.substep_colored)
-        self._lists_excess = _Launcher(kernels.lists_excess)
-        self._build = _Launcher(kernels.build_neighbors)
-        self._measure_particles = _Launcher(kernels.measure_particles)
-        self._undo_substep = _Launcher(kernels.undo_substep)
-        self._redo_margin = _Launcher(kernels.redo_margin)
-        self._step_frame_serial = _Launcher(kernels.step_frame_serial)
+        self._substep_partitioned = Launcher(kernels.substep_partitioned)
+        self._substep_colored = Launcher(kernels.substep_colored)
+        self._lists_excess = Launcher(kernels.lists_excess)
+        self._build = Launcher(kernels.build_neighbors)
+        self._measure_particles = Launcher(kernels.measure_particles)
+        self._undo_substep = Launcher(kernels.undo_substep)
+        self._redo_margin = Launcher(kernels.redo_margin)
+        self._step_frame_serial = Launcher(kernels.step_frame_serial)
+        self._copy_frame = Launcher(kernels.copy_frame)
         self._frame_out = ti.ndarray(ti.i32, shape=8)
         self._num_colors = model.num_colors
         self._nbr_count.fill(0)
@@ -354,6 +272,13 @@ class Solver:
         self._room = ti.ndarray(ti.math.vec4, shape=n)
         self._room_for = None
         self.schedule = self._resolve_schedule()
+        if self.config.crossing_guard:
+            self._crossings = CrossingFlags(
+                model.data.rest_positions, model.data.triangles,
+                serial=self.schedule is SpringSchedule.SERIAL)
+            self._frame_x = ti.ndarray(ti.math.vec3, shape=n)
+            self._frame_v = ti.ndarray(ti.math.vec3, shape=n)
+            self._frame_contacts = ti.ndarray(ti.i32, shape=(2, n))
         if self.schedule in (SpringSchedule.PARTITIONED, SpringSchedule.SERIAL):
             threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads)
             order, blocks = partition_springs(model.data, BLOCKS_PER_THREAD * threads)
@@ -432,17 +357,15 @@ class Solver:
     def _save_frame(self, state: State, control: Control):
         """What :meth:`_restore_frame` needs to run a frame again from here: positions,
         velocities and contact counts (device copies) and the grippers' motion."""
-        self._frame_x.copy_from(state.x)
-        self._frame_v.copy_from(state.v)
-        self._frame_contacts.copy_from(self._contacts)
+        self._copy_frame(state.x, state.v, self._contacts, self._frame_x, self._frame_v,
+                         self._frame_contacts, self.schedule is SpringSchedule.SERIAL)
         grippers = [(g.position.copy(), [w.copy() for w in g.waypoints]) for g in control.grippers]
         return grippers, self._read, self._counts_of
 
     def _restore_frame(self, saved, state: State, control: Control) -> None:
         grippers, self._read, self._counts_of = saved
-        state.x.copy_from(self._frame_x)
-        state.v.copy_from(self._frame_v)
-        self._contacts.copy_from(self._frame_contacts)
+        self._copy_frame(self._frame_x, self._frame_v, self._frame_contacts, state.x, state.v,
+                         self._contacts, self.schedule is SpringSchedule.SERIAL)
         for g, (position, waypoints) in zip(control.grippers, grippers):
             g.position, g.waypoints[:] = position.copy(), [w.copy() for w in waypoints]
         self._built_for = None  # built for positions of the run undone

@@ -439,7 +439,7 @@ def test_auto_schedule_runs_small_cpu_models_serially(ti_cpu):
 def test_cached_kernel_launch_matches_plain_call(ti_cpu):
     import taichi as ti
 
-    from taichi_garment.solver import _Launcher
+    from taichi_garment.launch import Launcher
 
     @ti.kernel
     def axpy(a: ti.f32, x: ti.types.ndarray(), y: ti.types.ndarray()) -> ti.f32:
@@ -452,7 +452,7 @@ def test_cached_kernel_launch_matches_plain_call(ti_cpu):
     x = ti.ndarray(ti.f32, shape=8)
     x.from_numpy(np.arange(8, dtype=np.float32))
     y = ti.ndarray(ti.f32, shape=8)
-    launch = _Launcher(axpy)
+    launch = Launcher(axpy)
     assert launch(2.0, x, y) == pytest.approx(56.0)  # first call: Taichi's own path
     assert launch._compiled is not None
     assert launch(1.0, x, y) == pytest.approx(56.0 + 28.0)  # cached instance, fresh scalar
@@ -468,7 +468,7 @@ def test_cached_kernel_launch_matches_plain_call(ti_cpu):
         calls.append(args)
         return len(calls)
 
-    fallback = _Launcher(plain)
+    fallback = Launcher(plain)
     assert fallback(1) == 1 and fallback(2) == 2 and fallback._plain
 
 
