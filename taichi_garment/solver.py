@@ -77,11 +77,12 @@ class SpringSchedule(enum.Enum):
     SERIAL = "serial"
 
 
-#: Runs of one frame at most under SolverConfig.crossing_guard: as it is, then as 2 and
-#: as 4 frames of a half and a quarter of its time (twice and four times the substeps).
-#: The sofa's seed-3 pile needed no third run in any of its 63 frames run again; a sheet
-#: thrown at 30 m/s through another at 10 substeps did (tests/test_contact_safety.py).
-CROSSING_RUNS = 3
+#: Runs of one frame at most under SolverConfig.crossing_guard: as it is, then as 2, 4
+#: and 8 frames of 1/2, 1/4 and 1/8 of its time (2, 4 and 8 times the substeps). The
+#: sofa's seed-3 pile needed no third run in any of its 63 frames run again; a sheet
+#: thrown at 30 m/s through another at 10 substeps did (tests/test_contact_safety.py);
+#: the washer's seed-7 pile kept 11 crossing edges with at most 4x, none with 8x.
+CROSSING_RUNS = 4
 
 #: Particles below which AUTO runs a CPU Solver on one thread (SpringSchedule.SERIAL).
 SERIAL_MAX_PARTICLES = 2000
@@ -113,9 +114,9 @@ class SolverConfig:
         check_divergence: measure NaN and speed after every frame (one small readback).
         spring_schedule: :class:`SpringSchedule` (or its value as a string).
         crossing_guard: after every frame, find the mesh edges passing through triangles
-            (the exact test of :mod:`taichi_garment.diagnostics`, on the device: a few
+            (the exact test of :mod:`taichi_garment.diagnostics`, on the device: ~17
             ms for a 6k-particle pile); a frame that made one that did not before is
-            undone and run again with twice, then four times the substeps (see
+            undone and run again with 2, 4, then 8 times the substeps (see
             :data:`CROSSING_RUNS`).
     """
 
@@ -324,8 +325,8 @@ class Solver:
     def _run_guarded_frame(self, state: State, control: Control, dt: float) -> None:
         """The frame of :meth:`_run_frame` under SolverConfig.crossing_guard: where it made
         a mesh edge pass through a triangle that did not before, it is undone and run
-        again as 2, then 4 frames of dt / 2 and dt / 4 (twice and four times the
-        substeps); the last run is kept whatever it gives (``stats.crossings_kept``)."""
+        again as 2, 4, then 8 frames of dt / 2, dt / 4 and dt / 8 (CROSSING_RUNS); the
+        last run is kept whatever it gives (``stats.crossings_kept``)."""
         flags = self._crossings
         key = (id(state), state.version, id(control), control.enabled_version)
         if self._crossings_for != key:  # set from outside since: flag where it starts
