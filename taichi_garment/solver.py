@@ -249,7 +249,7 @@ class Solver:
         """Substeps run since the Solver was made (each frame at least ``substeps``)."""
         self._built_for = None
         self._crossings = None  # SolverConfig.crossing_guard: the edges' flags
-        self._crossings_for = None  # the (state, version, control, enabled) they are of
+        self._crossings_for = None  # the _crossings_key they are of
         self._substep_partitioned = Launcher(kernels.substep_partitioned)
         self._substep_colored = Launcher(kernels.substep_colored)
         self._lists_excess = Launcher(kernels.lists_excess)
@@ -328,8 +328,8 @@ class Solver:
         again as 2, 4, then 8 frames of dt / 2, dt / 4 and dt / 8 (CROSSING_RUNS); the
         last run is kept whatever it gives (``stats.crossings_kept``)."""
         flags = self._crossings
-        key = (id(state), state.version, id(control), control.enabled_version)
-        if self._crossings_for != key:  # set from outside since: flag where it starts
+        if self._crossings_for != _crossings_key(state, control):
+            # set from outside since: flag where it starts
             control.sync()
             flags.update(state.x, control.enabled_d)
             flags.keep()
@@ -353,7 +353,7 @@ class Solver:
             self.stats.crossing_reruns += 1
             self._restore_frame(start, state, control)
         flags.keep()
-        self._crossings_for = (id(state), state.version, id(control), control.enabled_version)
+        self._crossings_for = _crossings_key(state, control)
 
     def _save_frame(self, state: State, control: Control):
         """What :meth:`_restore_frame` needs to run a frame again from here: positions,
@@ -690,6 +690,12 @@ class ContactStats:
     missed: int = 0
     crossing_reruns: int = 0
     crossings_kept: int = 0
+
+
+def _crossings_key(state: State, control: Control) -> tuple:
+    """What the crossing guard's flags are of: a State as the host last wrote it, and a
+    Control's enabled garments."""
+    return id(state), state.version, id(control), control.enabled_version
 
 
 def _grown(needed: int) -> int:

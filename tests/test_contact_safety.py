@@ -302,13 +302,20 @@ def test_material_values_must_be_finite(field):
         tg.ClothMaterial(**{field: float("nan")})
 
 
-def test_model_crossings_of_a_settled_two_sheet_drop_is_zero(ti_cpu):
+def _sheets_on_the_floor(*sheets):
+    """(model, state, control) of grid sheets (n, size m, origin m), one garment each,
+    above a floor plane at z = 0."""
     b = tg.ModelBuilder()
-    b.add_cloth(*grid_cloth(16, 0.4, origin=(-0.2, -0.2, 0.03)))
-    b.add_cloth(*grid_cloth(16, 0.4, origin=(-0.15, -0.15, 0.1)))
+    for n, size, origin in sheets:
+        b.add_cloth(*grid_cloth(n, size, origin=origin))
     b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
     model = b.finalize()
-    state, control = model.state(), model.control()
+    return model, model.state(), model.control()
+
+
+def test_model_crossings_of_a_settled_two_sheet_drop_is_zero(ti_cpu):
+    model, state, control = _sheets_on_the_floor(
+        (16, 0.4, (-0.2, -0.2, 0.03)), (16, 0.4, (-0.15, -0.15, 0.1)))
     run(Solver(model), state, control, 40)
     assert model_crossings(model, state.positions()).count == 0
 
@@ -374,14 +381,8 @@ def test_a_fine_sheet_does_not_fall_through_a_coarse_one(ti_cpu):
 def _corner_yanked_over_a_sheet(margin, schedule, gap=0.03, frames=24):
     """(positions, ContactStats) after the top one of two stacked sheets (``gap`` m above
     the other) was yanked by one corner at 2 m/s across it (list margin ``margin`` m)."""
-    b = tg.ModelBuilder()
-    v0, f0 = grid_cloth(12, 0.3, origin=(-0.15, -0.15, 0.01))
-    v1, f1 = grid_cloth(12, 0.3, origin=(-0.12, -0.12, 0.01 + gap))
-    b.add_cloth(v0, f0)
-    b.add_cloth(v1, f1)
-    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
-    model = b.finalize()
-    state, control = model.state(), model.control()
+    model, state, control = _sheets_on_the_floor(
+        (12, 0.3, (-0.15, -0.15, 0.01)), (12, 0.3, (-0.12, -0.12, 0.01 + gap)))
     solver = Solver(model, SolverConfig(spring_schedule=schedule, contact_margin=margin))
     run(solver, state, control, 6)
     gripper = control.add_gripper(speed=2.0)
@@ -479,12 +480,8 @@ def test_device_crossing_flags_are_the_exact_counts_edges(ti_cpu):
 def _sheet_thrown_through_a_sheet(speed, guard):
     """(positions, solver) after a small sheet thrown down at ``speed`` m/s onto a larger
     one lying on the floor, 10 frames at 10 substeps."""
-    b = tg.ModelBuilder()
-    b.add_cloth(*grid_cloth(10, 0.2, origin=(-0.1, -0.1, 0.02)))
-    b.add_cloth(*grid_cloth(8, 0.12, origin=(-0.06, -0.06, 0.08)))
-    b.add_collider(Collider(Plane((0, 0, 1), 0.0)))
-    model = b.finalize()
-    state, control = model.state(), model.control()
+    model, state, control = _sheets_on_the_floor(
+        (10, 0.2, (-0.1, -0.1, 0.02)), (8, 0.12, (-0.06, -0.06, 0.08)))
     v = state.velocities()
     v[model.garment_slice(1), 2] = -speed
     state.set_velocities(v)
