@@ -87,6 +87,7 @@ __all__ = [
     "binary_metrics",
     "auroc",
     "reliability",
+    "choice_success",
     "label_adaptation",
     "margin_rule_for",
     "main",
@@ -96,7 +97,8 @@ PAPER_EPOCHS = {ModuleKind.RETRIEVAL: 120, ModuleKind.PICK: 80, ModuleKind.PLACE
 # The place module runs two encoders per sample, hence half the batch.
 PAPER_BATCH = {ModuleKind.RETRIEVAL: 128, ModuleKind.PICK: 128, ModuleKind.PLACE: 64}
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_accuracy", "val_precision",
-              "val_recall", "val_auroc", "lr", "epoch_time_s", "train_samples_per_s")
+              "val_recall", "val_auroc", "val_chosen_success", "val_tried_success",
+              "val_choice_clouds", "lr", "epoch_time_s", "train_samples_per_s")
 
 
 class TrainError(RuntimeError):
@@ -285,6 +287,35 @@ def reliability(scores: np.ndarray, labels: np.ndarray, bins: int = 10) -> dict[
             ece += n * abs(float(y[m].mean()) - float(s[m].mean()))
     return {"bins": rows, "num_samples": len(s),
             "ece": ece / len(s) if len(s) else float("nan")}
+
+
+def choice_success(scores: np.ndarray, labels: np.ndarray, clouds: np.ndarray
+                   ) -> dict[str, float]:
+    """What choosing by score gains over choosing at random, on held-out labels alone.
+
+    Each cloud with two or more labelled actions is one observation with the outcomes of
+    several actions tried from the same snapshot (dense counterfactual labels). Over those
+    clouds: ``chosen_success``, the mean label of each cloud's highest-scored action (ties
+    averaged), and ``tried_success``, the mean of each cloud's mean label (a random choice
+    among the same actions); ``choice_clouds`` counts them. A paired estimate of what a
+    greedy policy gains over random, restricted to the actions tried (NaN without such
+    clouds)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels, dtype=np.float64).ravel()
+    c = np.asarray(clouds).ravel()
+    chosen, tried = [], []
+    for cloud in np.unique(c):
+        m = c == cloud
+        if m.sum() < 2:
+            continue
+        best = s[m] == s[m].max()
+        chosen.append(y[m][best].mean())
+        tried.append(y[m].mean())
+    if not chosen:
+        return {"chosen_success": float("nan"), "tried_success": float("nan"),
+                "choice_clouds": 0}
+    return {"chosen_success": float(np.mean(chosen)), "tried_success": float(np.mean(tried)),
+            "choice_clouds": len(chosen)}
 
 
 # --------------------------------------------------------------------------- loop pieces
@@ -525,6 +556,9 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
             scores, labels, loss_sum_val = held_out_scores(model, val_set, cfg.batch_size,
                                                             device)
             val = {"loss": loss_sum_val / len(scores), **binary_metrics(scores, labels)}
+            clouds = getattr(val_set, "cloud_ids", None)
+            if clouds is not None:
+                val.update(choice_success(scores, labels, clouds))
             if cfg.module is ModuleKind.RETRIEVAL:
                 # P_high's threshold from held-out piles: the score above which this
                 # epoch's model retrieves with the asked precision.
@@ -558,10 +592,16 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         _write_curve(out / "curve.png", history, f"{cfg.module.value} affordance")
         done = epoch
         if cfg.progress:
+            choice = ""
+            if row.get("val_choice_clouds"):
+                choice = (f", best-scored of each cloud's tried actions succeeds "
+                          f"{row['val_chosen_success']:.3f} against "
+                          f"{row['val_tried_success']:.3f} at random "
+                          f"({row['val_choice_clouds']} clouds)")
             LOG.info(epochs.step(
                 f"epoch {epoch}/{cfg.epochs}: train {row['train_loss']:.4f} val "
                 f"{row['val_loss']:.4f} acc {row['val_accuracy']:.3f} auroc "
-                f"{format_auroc(row['val_auroc'])}"))
+                f"{format_auroc(row['val_auroc'])}{choice}"))
     return TrainResult(out, last_path, best_path if best_path.exists() else None, done, step,
                        history, model)
 

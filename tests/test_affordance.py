@@ -454,6 +454,21 @@ def test_reliability_bins_scores_and_weighs_the_calibration_error():
     assert math.isnan(T.reliability(np.zeros(0), np.zeros(0))["ece"])
 
 
+def test_choice_success_compares_each_clouds_best_scored_action_with_its_mean():
+    # cloud 0: the best-scored action fails (mean 2/3); cloud 1: a success and a failure tie
+    # at the top (0.5; mean 2/3); cloud 2: one label only, left out.
+    scores = np.array([0.9, 0.2, 0.1, 0.7, 0.7, 0.1, 0.99])
+    labels = np.array([0, 1, 1, 1, 0, 1, 1])
+    clouds = np.array([0, 0, 0, 1, 1, 1, 2])
+    got = T.choice_success(scores, labels, clouds)
+    assert got["choice_clouds"] == 2
+    assert got["chosen_success"] == pytest.approx((0.0 + 0.5) / 2)
+    assert got["tried_success"] == pytest.approx((2 / 3 + 2 / 3) / 2)
+    flipped = T.choice_success(1.0 - scores, labels, clouds)
+    assert flipped["chosen_success"] == pytest.approx((1.0 + 1.0) / 2)
+    assert math.isnan(T.choice_success(scores[-1:], labels[-1:], clouds[-1:])["chosen_success"])
+
+
 def test_train_cli_epoch_resume_and_errors(tmp_path, rng, capsys):
     root = tmp_path / "ds"
     with D.ShardWriter(root, "retrieval", shard_size=8) as w:
@@ -471,7 +486,7 @@ def test_train_cli_epoch_resume_and_errors(tmp_path, rng, capsys):
     assert cal["epoch"] == 1 and sum(b["count"] for b in cal["bins"]) == cal["num_samples"] > 0
     assert T.main(args + ["--epochs", "2", "--resume"]) == 0
     rows = list(csv.DictReader((out / "metrics.csv").open()))
-    assert [r["epoch"] for r in rows] == ["1", "2"]
+    assert [r["epoch"] for r in rows] == ["1", "2"] and "val_chosen_success" in rows[0]
     assert int(rows[1]["step"]) == 2 * int(rows[0]["step"])
     _, meta = load_checkpoint(out / "last.pt")
     assert meta.epoch == 2 and meta.optimizer_state is not None
