@@ -209,6 +209,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (EvalError, PolicyError, ValueError, PileError, CliError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished piles are kept in {journal_path(a.out)}; rerun "
+              "the same command to go on", file=sys.stderr)
+        return 130
     print(format_table(report))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0

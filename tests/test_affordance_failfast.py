@@ -178,6 +178,21 @@ def test_failed_evaluation_leaves_nothing_and_keeps_the_old_report(tmp_path, no_
     assert (out / "results.json").read_text() == '{"old": true}'
 
 
+def test_an_interrupted_evaluation_says_how_to_go_on_in_one_line(tmp_path, no_work, capsys,
+                                                                  monkeypatch):
+    import affordance.evaluate as E
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(E, "evaluate", interrupted)
+    out = tmp_path / "eval"
+    code, err = _run(E.main, ["sofa", "--policy", "random", "--out", str(out)], capsys)
+    assert code == 130 and len(err) == 1 and "rerun the same command" in err[0], err
+    assert str(tmp_path / ".eval.piles") in err[0]
+    assert not out.exists() and not list(tmp_path.glob(".eval.*.tmp"))  # nothing staged left
+
+
 def test_a_sigterm_leaves_no_staging_folder(tmp_path, checkout_env):
     # kill / a scheduler's stop: Python would end without cleanup; an open OutputStage
     # turns the signal into SystemExit, so its half-written staging folder goes too.
