@@ -39,6 +39,7 @@ __all__ = [
     "ShardDataset",
     "cloud_batches",
     "pile_in_val",
+    "choice_headroom",
     "dataset_stats",
     "main",
 ]
@@ -248,11 +249,59 @@ def _kind_groups(root: pathlib.Path) -> list[list[pathlib.Path]]:
     return list(groups.values())
 
 
+def choice_headroom(points: np.ndarray, garment_ids: np.ndarray, action_index: np.ndarray,
+                    label: np.ndarray, pile_seed: np.ndarray) -> dict[str, Any]:
+    """How much choosing the garment could gain in the retrievals of a dataset: over the
+    clouds on which actions on two or more garments were tried (and labelled), the
+    success of all tried actions against that of each cloud's best tried garment (its
+    actions' mean success), for every such cloud and for each pile's full cloud (the one
+    showing the most garments, before any was retrieved). The best garment is picked
+    from a few tries each, so it reads high by chance as well: an upper bound, not what a
+    policy can reach; equal figures say the data holds nothing to choose between.
+
+    Args:
+        points: (M, N, 3) the samples' clouds, m.
+        garment_ids: (M, N) garment of each point.
+        action_index: (M,) the acted-on point.
+        label: (M,) 1 success, 0 failure, else unlabelled.
+        pile_seed: (M,) the pile each sample comes from.
+    """
+    ids = _cloud_ids(points)
+    target = np.asarray(garment_ids)[np.arange(len(ids)), np.asarray(action_index)]
+    shown = np.array([len(np.unique(g)) for g in garment_ids])
+    full = {}
+    for i in range(len(ids)):  # per pile, its cloud showing the most garments
+        best = full.get(int(pile_seed[i]))
+        if best is None or shown[i] > shown[best]:
+            full[int(pile_seed[i])] = i
+    full_clouds = {int(ids[i]) for i in full.values()}
+    rows = {"all": ([], []), "full": ([], [])}
+    labelled = (label == 0) | (label == 1)
+    for cloud in np.unique(ids):
+        m = (ids == cloud) & labelled
+        garments = np.unique(target[m])
+        if len(garments) < 2:
+            continue
+        best = max(float(label[m & (target == g)].mean()) for g in garments)
+        for which in ("all", "full") if int(cloud) in full_clouds else ("all",):
+            rows[which][0].append(float(label[m].mean()))
+            rows[which][1].append(best)
+    out = {}
+    for which, (tried, best) in rows.items():
+        out[which] = {"clouds": len(tried),
+                      "tried_success": round(float(np.mean(tried)), 4) if tried else None,
+                      "best_garment_success": round(float(np.mean(best)), 4) if best else None}
+    return out
+
+
 def dataset_stats(root: os.PathLike | str,
                   dirs: Sequence[pathlib.Path] | None = None) -> dict[str, Any]:
     """Counts per scene, label balance, failure reasons and category mix (no clouds read)."""
     dirs = list(dirs) if dirs is not None else dataset_dirs(pathlib.Path(root))
     keys = ("label", "scene", "pile_seed", "reason", "categories")
+    kind = SampleKind(read_manifest(dirs[0])["sample_kind"]) if dirs else None
+    if kind is SampleKind.RETRIEVAL:
+        keys += ("points", "garment_ids", "action_index")
     a, kind, npts = load_dirs(dirs, keys, None)
     per_scene: dict[str, dict[str, Any]] = {}
     for scene in sorted(set(a["scene"].tolist())):
@@ -268,6 +317,10 @@ def dataset_stats(root: os.PathLike | str,
             "reasons": dict(collections.Counter(r for r in a["reason"][m].tolist() if r)),
             "categories": dict(sorted(cats.items())),
         }
+        if kind is SampleKind.RETRIEVAL:
+            per_scene[scene]["choice_headroom"] = choice_headroom(
+                a["points"][m], a["garment_ids"][m], a["action_index"][m], lab,
+                a["pile_seed"][m])
     return {
         "root": str(root),
         "sample_kind": kind.value,
@@ -297,6 +350,12 @@ def _print_stats(st: Mapping[str, Any]) -> None:
                 "    failure reasons: "
                 + ", ".join(f"{k} {v}" for k, v in sorted(s["reasons"].items()))
             )
+        for which, h in s.get("choice_headroom", {}).items():
+            if h["clouds"]:
+                what = "full piles' clouds" if which == "full" else "clouds"
+                print(f"    choice headroom, {h['clouds']} {what} with 2+ garments tried: "
+                      f"success {h['tried_success']:.3f} over all tried, "
+                      f"{h['best_garment_success']:.3f} for the best tried garment")
         print(
             "    category mix (garments over samples): "
             + (", ".join(f"{k} {v}" for k, v in s["categories"].items()) or "none")

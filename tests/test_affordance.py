@@ -313,6 +313,32 @@ def _adaptation_sample(rng, pile, n=96):
                               pts + 0.01, "sofa", pile)
 
 
+def test_choice_headroom_compares_the_best_tried_garment_with_all_tried(tmp_path, rng, capsys):
+    """Per cloud with two garments tried: garment 0 always retrieved, garment 1 never:
+    0.5 over all tried, 1.0 for the best garment; a cloud with one garment tried is not
+    counted, and a pile's full cloud is the one showing the most garments."""
+    root = tmp_path / "ds"
+    n = 96
+    with D.ShardWriter(root, "retrieval") as w:
+        for pile in range(3):
+            full = _cloud(rng, n)
+            gid = (np.arange(n) % 3).astype(np.int16)  # 3 garments shown
+            for i in (0, 3, 1, 4):  # points on garments 0, 0, 1, 1
+                w.add(D.RetrievalSample(full, gid, ["tshirt", "trousers", "hat"], full[i],
+                                        int(gid[i] == 0), "sofa", pile,
+                                        "" if gid[i] == 0 else "others_dragged_out"))
+            later = _cloud(rng, n)  # 2 garments shown, only garment 1 tried
+            gid2 = (np.arange(n) % 2 + 1).astype(np.int16)
+            w.add(D.RetrievalSample(later, gid2, ["tshirt", "trousers", "hat"], later[0],
+                                    0, "sofa", pile, "others_dragged_out"))
+    h = DS.dataset_stats(root)["scenes"]["sofa"]["choice_headroom"]
+    assert h["all"] == {"clouds": 3, "tried_success": 0.5, "best_garment_success": 1.0}
+    assert h["full"] == h["all"]
+    assert DS.main(["stats", str(root)]) == 0
+    assert "3 full piles' clouds with 2+ garments tried: success 0.500 over all tried, " \
+        "1.000 for the best tried garment" in capsys.readouterr().out
+
+
 def test_shard_writer_resume(tmp_path, rng):
     root = tmp_path / "ds"
     w = D.ShardWriter(root, D.SampleKind.RETRIEVAL, shard_size=4)
