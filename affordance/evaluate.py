@@ -5,7 +5,7 @@ CLI::
     python -m affordance.evaluate --scene washer|sofa|basket|all --policy NAME [NAME ...]
         --episodes E --seed S [--checkpoints DIR] [--out renders/eval] [--garments K]
         [--resolution M | --resolution-scale X] [--held-out-category NAME | --novel-shapes]
-        [--figures] [--workers W]
+        [--figures] [--workers W] [--journal-only]
 
 Pile seeds. Episode ``i`` of a run with seed ``S`` evaluates pile ``10**6 + S*1000 + i``
 (``--novel-shapes``: ``2*10**6 + S*1000 + i``), with ``0 <= S < 1000`` and ``E <= 1000``, so
@@ -22,6 +22,9 @@ Long runs. ``--workers W`` runs W piles at once, one process each. Every finishe
 kept in ``.<out>.piles/`` beside ``--out`` (:mod:`affordance.evaluation.journal`): an
 interrupted run, rerun with the same settings and checkpoints, goes on from there, and a
 rerun with more ``--episodes`` runs only the new piles (delete the folder to free it).
+``--journal-only`` (the same settings, from another shell while a run goes on, or after
+one was stopped) runs nothing and writes the report of the piles done so far, marked as
+interim: the first piles of the seed block that every named policy has run on.
 
 Splits. Garment shapes are generated from the pile seed, so held-out pile seeds are new
 piles *and* new garment shapes of the seen categories: the default split is already "novel
@@ -173,6 +176,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int_range(1, MAX_WORKERS), default=default("workers"),
                    help="piles run at once, one process each (default %(default)s; the "
                         "results do not depend on it)")
+    p.add_argument("--journal-only", action="store_true",
+                   help="run no pile: report on the piles the journal beside --out holds for "
+                        "every policy (an interim report of a run under way or interrupted)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     return p
 
@@ -192,7 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             categories=tuple(a.categories) if a.categories else None,
             held_out_category=a.held_out_category, novel_shapes=a.novel_shapes,
             step_budget=a.step_budget, num_points=a.num_points, figures=a.figures,
-            arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold, workers=a.workers)
+            arch=a.arch, stage=a.stage, paper_threshold=a.paper_threshold, workers=a.workers,
+            journal_only=a.journal_only)
         # The output folder first (a file, unwritable, someone else's files: one line),
         # then the checkpoints, all before any simulation; the report is written into a
         # staging folder that replaces --out only once it is complete.

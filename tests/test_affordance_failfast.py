@@ -193,6 +193,18 @@ def test_an_interrupted_evaluation_says_how_to_go_on_in_one_line(tmp_path, no_wo
     assert not out.exists() and not list(tmp_path.glob(".eval.*.tmp"))  # nothing staged left
 
 
+def test_an_interim_report_without_a_journal_is_one_line_and_leaves_nothing(tmp_path, no_work,
+                                                                            capsys):
+    import affordance.evaluate as E
+
+    out = tmp_path / "eval"
+    code, err = _run(E.main, ["sofa", "--policy", "random", "--out", str(out),
+                              "--journal-only"], capsys)
+    assert code == 2 and len(err) == 1 and "no journal of an evaluation" in err[0], err
+    assert str(tmp_path / ".eval.piles") in err[0]
+    assert not out.exists() and not (tmp_path / ".eval.piles").exists()
+
+
 def test_a_sigterm_leaves_no_staging_folder(tmp_path, checkout_env):
     # kill / a scheduler's stop: Python would end without cleanup; an open OutputStage
     # turns the signal into SystemExit, so its half-written staging folder goes too.

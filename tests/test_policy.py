@@ -479,8 +479,18 @@ def test_workers_and_resume_give_the_same_report(ti_cpu, tmp_path, monkeypatch):
     two = evaluate(dataclasses.replace(cfg, workers=2)).to_dict()["results"]
     assert two == one
     (journal.path / "sofa-0001.pkl").unlink()  # as if interrupted during the second pile
-    ran = []
+    # An interim report runs nothing and reports the piles done; a journal of other pile
+    # settings is not found, and this one is left as it is.
     real_run = eval_run._SceneRunner.run
+    monkeypatch.setattr(eval_run._SceneRunner, "run", lambda *a: pytest.fail("ran a pile"))
+    interim = evaluate(dataclasses.replace(cfg, journal_only=True), journal=journal)
+    assert {n: r["episodes"] for n, r in interim.to_dict()["results"]["sofa"].items()} == {
+        n: r["episodes"][:1] for n, r in one["sofa"].items()}
+    seed1 = dataclasses.replace(cfg, journal_only=True, seed=1)
+    with pytest.raises(EvalError, match="no journal of an evaluation"):
+        evaluate(seed1, journal=EpisodeJournal(journal.path, run_fingerprint(seed1)))
+    assert (journal.path / "sofa-0000.pkl").is_file()
+    ran = []
     monkeypatch.setattr(eval_run._SceneRunner, "run", lambda self, index, policies: (
         ran.append((index, sorted(policies))) or real_run(self, index, policies)))
     assert evaluate(cfg, journal=journal).to_dict()["results"] == one

@@ -73,6 +73,9 @@ class EvalConfig:
         figures: write figures under ``out/figures``.
         workers: piles run at once, each in its own process (1: in this one); the
             results do not depend on it.
+        journal_only: run no pile; report on the first piles of the seed block that the
+            run's journal already holds for every policy (an interim report of a run
+            under way or interrupted: fewer than ``episodes`` piles where it is not done).
     """
 
     scenes: tuple[str, ...] = ("washer",)
@@ -94,6 +97,7 @@ class EvalConfig:
     stage: Stage | None = None  # every learned policy on this stage's modules
     paper_threshold: bool = False  # P_high at the paper's 0.9, not the calibrated threshold
     workers: int = 1
+    journal_only: bool = False
 
     def __post_init__(self) -> None:
         from scenes.config import scene_names

@@ -38,7 +38,7 @@ _VERSION = 1
 # Settings that do not change what a pile's episodes are (the policies' own settings are in
 # their fingerprints): a rerun may differ in them.
 _NOT_FINGERPRINTED = ("out", "workers", "episodes", "policies", "checkpoints", "stage",
-                      "paper_threshold", "figures")
+                      "paper_threshold", "figures", "journal_only")
 
 
 @dataclasses.dataclass
@@ -133,7 +133,7 @@ class EpisodeJournal:
     def open(self) -> dict[tuple[str, int], PileEpisodes]:
         """The piles already finished, by (scene, index); a journal of another
         evaluation (or an unreadable one) is cleared and an empty one started."""
-        found = self._read()
+        found = self.read()
         if found is None:
             shutil.rmtree(self.path, ignore_errors=True)
             self.path.mkdir(parents=True, exist_ok=True)
@@ -142,7 +142,9 @@ class EpisodeJournal:
             found = {}
         return found
 
-    def _read(self) -> dict[tuple[str, int], PileEpisodes] | None:
+    def read(self) -> dict[tuple[str, int], PileEpisodes] | None:
+        """The piles already finished, by (scene, index), changing nothing; None where
+        ``path`` holds no journal of this evaluation."""
         try:
             meta = json.loads((self.path / _META).read_text())
         except (OSError, ValueError):

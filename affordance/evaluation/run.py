@@ -128,7 +128,13 @@ def evaluate(config: EvalConfig, factory: PolicyFactory | None = None,
                                  config.stage)
         factory = checkpoint_factory(config, found)
     start = time.perf_counter()
-    done = journal.open() if journal is not None else {}
+    if config.journal_only:
+        done = journal.read() if journal is not None else None
+        if done is None:
+            where = journal.path if journal is not None else "(none given)"
+            raise EvalError(f"no journal of an evaluation with these pile settings at {where}")
+    else:
+        done = journal.open() if journal is not None else {}
     tracker = Progress(len(config.scenes) * config.episodes)
     results: dict[str, dict[str, dict[str, Any]]] = {}
     timing: dict[str, dict[str, dict[str, Any]]] = {}
@@ -217,8 +223,9 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
     Seeds are tried in block order; one whose pile cannot be built is recorded and the
     next seed takes its place, the same for every policy (the comparison stays paired).
     What ``done`` holds (the journal) is not run again: a pile in it runs only the
-    policies it lacks. In a pool, at most ``config.workers`` piles run at once and no seed
-    is started that the run could not need."""
+    policies it lacks (``config.journal_only``: none runs; the piles end before the first
+    one the journal lacks for some policy). In a pool, at most ``config.workers`` piles
+    run at once and no seed is started that the run could not need."""
     piles: dict[int, PileEpisodes] = {}
     running: list = []  # multiprocessing AsyncResults
     next_index = 0
@@ -258,6 +265,9 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
                     finished(pile, fresh=False)
                     continue
                 earlier[index] = pile
+            if config.journal_only:
+                next_index = SEEDS_PER_RUN  # the journal's piles end here
+                break
             if pool is None:
                 finished(run(index, todo), fresh=True)
             else:
@@ -271,10 +281,12 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
             running.remove(result)
             finished(result.get(), fresh=True)  # a worker's exception is raised here
     built = sorted((p for p in piles.values() if p.skipped is None), key=lambda p: p.index)
-    if len(built) < config.episodes:
+    if config.journal_only and not built:
+        raise EvalError(f"the journal holds no {scene} pile that every policy has run on")
+    if len(built) < config.episodes and not config.journal_only:
         raise EvalError(f"only {len(built)} of {config.episodes} piles could be built from "
                         f"the {SEEDS_PER_RUN} seeds of run seed {config.seed}")
-    last = built[config.episodes - 1].index
+    last = built[min(config.episodes, len(built)) - 1].index
     return [piles[i] for i in sorted(piles) if i <= last]
 
 
