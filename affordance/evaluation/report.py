@@ -108,8 +108,8 @@ def _markdown(report: EvalReport) -> str:
     if c.journal_only:
         done = ", ".join(f"{scene} {len(next(iter(r.values()))['episodes'])}"
                          for scene, r in report.results.items())
-        head.insert(2, f"**Interim report** from the run's journal: piles done of the "
-                       f"{c.episodes} per scene: {done}.")
+        head.insert(2, f"**Interim report** from the run's journal: {done} of the "
+                       f"{c.episodes} piles per scene done.")
     for scene, skipped in report.skipped.items():
         if skipped:
             # Counted, not named: a replaced seed is no pile of this report (results.json
