@@ -375,25 +375,40 @@ class GarmentPileEnv:
 
     def _lower(self, target: int, step) -> None:
         """Lower the target over the target region until its lowest particle is
-        ``release_clearance`` m above the region's floor or rests on something (it went
-        down by less than a quarter of the handle's travel over LOWER_REST_FRAMES
-        frames), as a robot sets a garment down before letting go."""
+        ``release_clearance`` m above the region's floor or it rests on something (its
+        centre of area went down by less than a quarter of the handle's travel over
+        LOWER_REST_FRAMES frames), as a robot sets a garment down before letting go.
+
+        The centre, not the lowest particle: a garment carried over swings, and its lowest
+        particle rose while the handle went down often enough to stop the lowering half a
+        metre up (a sofa dress dropped from 0.58 m landed 35 % inside the basket)."""
         pile = self._pile()
         rc = self.config.retrieval
         floor = rc.target_region.lo[2] + rc.release_clearance
         s = slice(*pile.model.data.particle_offsets[target : target + 2])
-        lowest = [float(pile.state.positions()[s, 2].min())]
-        if lowest[0] <= floor:
+        weights = self.judge.areas[s] / self.judge.areas[s].sum()
+
+        def heights() -> tuple[float, float]:
+            z = pile.state.positions()[s, 2]
+            return float(z.min()), float(weights @ z)
+
+        lowest, centre = heights()
+        if lowest <= floor:
             return
-        pile.control.follow(self._gripper, [self._gripper.position - (0.0, 0.0, lowest[0] - floor)],
-                            rc.speed)
+        # Down towards the floor itself, not by the lowest particle's height now: a
+        # swinging garment's lowest particle is lower at some frames than at others.
+        goal = np.array(self._gripper.position, dtype=np.float64)
+        goal[2] = floor
+        pile.control.follow(self._gripper, [goal], rc.speed)
+        centres = [centre]
         while self._gripper.moving:
             step()
-            lowest.append(float(pile.state.positions()[s, 2].min()))
-            if lowest[-1] <= floor:
+            lowest, centre = heights()
+            centres.append(centre)
+            if lowest <= floor:
                 break
-            if len(lowest) > LOWER_REST_FRAMES:
-                went_down = lowest[-1 - LOWER_REST_FRAMES] - lowest[-1]
+            if len(centres) > LOWER_REST_FRAMES:
+                went_down = centres[-1 - LOWER_REST_FRAMES] - centres[-1]
                 if went_down < 0.25 * rc.speed * FRAME_DT * LOWER_REST_FRAMES:
                     break
         pile.control.stop(self._gripper)
@@ -433,8 +448,10 @@ class _Motion:
     touched_floor: bool = False
 
 
-#: Frames over which a lowered garment that stopped going down counts as resting.
-LOWER_REST_FRAMES = 5
+#: Frames over which a lowered garment that stopped going down counts as resting: 0.25 s,
+#: 15 cm of the handle's travel at 0.6 m/s, longer than a carried garment's swing moves
+#: its centre up.
+LOWER_REST_FRAMES = 15
 
 
 def resolve_waypoints(start: np.ndarray, waypoints) -> list[np.ndarray]:

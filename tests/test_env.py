@@ -72,6 +72,28 @@ def test_successful_retrieval_removes_the_garment(env, start, retrievable):
     assert not env.done
 
 
+def test_a_retrieval_sets_the_garment_down_before_letting_go(env, start, retrievable):
+    """Lowered over the target region until the garment's lowest particle is
+    release_clearance above its floor: released there, not from where a swing of the
+    carried garment stopped the lowering (each frame's lowest particle and grip kept)."""
+    snap, _ = start
+    point, target = retrievable
+    env.restore(snap)
+    pile = env.pile
+    s = pile.model.garment_slice(target)
+    frames = []
+    env.on_frame = lambda t: frames.append((float(pile.state.positions()[s, 2].min()),
+                                            env._gripper.active))
+    try:
+        assert env.retrieve(point).success
+    finally:
+        env.on_frame = None
+        env.restore(snap)
+    rc = env.config.retrieval
+    held = [z for z, active in frames if active]
+    assert held[-1] <= rc.target_region.lo[2] + rc.release_clearance + 0.02
+
+
 def test_restore_replays_identically(env, start):
     snap, obs = start
     env.restore(snap)
