@@ -294,7 +294,7 @@ class GarmentPileEnv:
         outside_before = self.judge.outside_fractions(self._pile().state.positions())
         motion = _Motion()
         try:
-            self._follow(kind, grasp, place, target, motion)
+            self._follow(kind, grasp, place, target, held, motion)
         except SimulationDiverged:
             self._pile().control.release(self._gripper)
             self.done = True
@@ -342,7 +342,7 @@ class GarmentPileEnv:
         return [grasp + (0, 0, lift), place + (0, 0, lift), place + (0, 0, 0.03)]
 
     def _follow(self, kind: ActionKind, grasp: np.ndarray, place, target: int,
-                motion: _Motion) -> None:
+                held: tuple[int, ...], motion: _Motion) -> None:
         """Carry, lower (a retrieval, see :meth:`_lower`), release and settle, recording in
         ``motion`` the simulated time and whether the target touched the floor: checked
         every frame of a retrieval's carry (it ends over the floor beside the fixture, so
@@ -366,26 +366,29 @@ class GarmentPileEnv:
                 if kind is ActionKind.RETRIEVE:
                     break
         if kind is ActionKind.RETRIEVE and not motion.touched_floor:
-            self._lower(target, step)
+            self._lower(held, step)
         control.release(self._gripper)
         for _ in range(round(rc.release_settle_time / FRAME_DT)):
             step()
             if kind is ActionKind.PICK_PLACE and not motion.touched_floor:
                 motion.touched_floor = self.judge.touches_floor(state.positions(), target)
 
-    def _lower(self, target: int, step) -> None:
-        """Lower the target over the target region until its lowest particle is
-        ``release_clearance`` m above the region's floor or it rests on something (its
+    def _lower(self, held: tuple[int, ...], step) -> None:
+        """Lower the held garments over the target region until their lowest particle is
+        ``release_clearance`` m above the region's floor or they rest on something (their
         centre of area went down by less than a quarter of the handle's travel over
         LOWER_REST_FRAMES frames), as a robot sets a garment down before letting go.
 
         The centre, not the lowest particle: a garment carried over swings, and its lowest
         particle rose while the handle went down often enough to stop the lowering half a
-        metre up (a sofa dress dropped from 0.58 m landed 35 % inside the basket)."""
+        metre up (a sofa dress dropped from 0.58 m landed 35 % inside the basket). Every
+        held garment, not the target alone: one hanging below the target, already on the
+        floor, was pressed into it by the handle until the simulation diverged."""
         pile = self._pile()
         rc = self.config.retrieval
         floor = rc.target_region.lo[2] + rc.release_clearance
-        s = slice(*pile.model.data.particle_offsets[target : target + 2])
+        s = np.concatenate([np.arange(*pile.model.data.particle_offsets[g : g + 2])
+                            for g in held])
         weights = self.judge.areas[s] / self.judge.areas[s].sum()
 
         def heights() -> tuple[float, float]:

@@ -148,9 +148,17 @@ def test_wide_grasp_drags_the_neighbour_out(ti_cpu):
     a, b = (obs.points[obs.garment_ids == g] for g in env.garments_left_ids)
     gap = np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
     assert gap.min() < 0.1
+    frames = []
+    env.on_frame = lambda t: frames.append((float(env.pile.state.positions()[:, 2].min()),
+                                            env._gripper.active))
     out = env.retrieve(a[np.argmin(gap)])
     assert len(out.held) == 2  # both garments came along
     assert out.reason is OutcomeReason.OTHERS_DRAGGED_OUT and out.moved_out
+    # Both are lowered as one: let go at the first frame either is down, not pressed into
+    # the floor until the other is.
+    rc = wide.retrieval
+    down = [z <= rc.target_region.lo[2] + rc.release_clearance for z, active in frames if active]
+    assert sum(down) <= 1
 
 
 def test_pick_place_moves_the_garment(env, start):
