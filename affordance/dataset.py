@@ -296,7 +296,8 @@ def choice_headroom(points: np.ndarray, garment_ids: np.ndarray, action_index: n
 
 def dataset_stats(root: os.PathLike | str,
                   dirs: Sequence[pathlib.Path] | None = None) -> dict[str, Any]:
-    """Counts per scene, label balance, failure reasons and category mix (no clouds read)."""
+    """Counts per scene, label balance, failure reasons and category mix, and for
+    retrieval samples the choice headroom (:func:`choice_headroom`, from their clouds)."""
     dirs = list(dirs) if dirs is not None else dataset_dirs(pathlib.Path(root))
     keys = ("label", "scene", "pile_seed", "reason", "categories")
     kind = SampleKind(read_manifest(dirs[0])["sample_kind"]) if dirs else None

@@ -387,8 +387,7 @@ class GarmentPileEnv:
         pile = self._pile()
         rc = self.config.retrieval
         floor = rc.target_region.lo[2] + rc.release_clearance
-        s = np.concatenate([np.arange(*pile.model.data.particle_offsets[g : g + 2])
-                            for g in held])
+        s = np.r_[tuple(pile.model.garment_slice(g) for g in held)]
         weights = self.judge.areas[s] / self.judge.areas[s].sum()
 
         def heights() -> tuple[float, float]:

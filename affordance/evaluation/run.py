@@ -266,8 +266,7 @@ def _scene_piles(config: EvalConfig, scene: str, keys: Mapping[str, str],
                     continue
                 earlier[index] = pile
             if config.journal_only:
-                next_index = SEEDS_PER_RUN  # the journal's piles end here
-                break
+                break  # the journal's piles end here (and nothing runs)
             if pool is None:
                 finished(run(index, todo), fresh=True)
             else:
