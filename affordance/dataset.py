@@ -39,6 +39,8 @@ __all__ = [
     "ShardDataset",
     "cloud_batches",
     "pile_in_val",
+    "spread_points",
+    "SPREAD_POINTS",
     "choice_headroom",
     "dataset_stats",
     "main",
@@ -83,6 +85,33 @@ def _val_mask(
 
 
 # --------------------------------------------------------------------------- dataset
+
+
+SPREAD_POINTS = 16  # most points a label spreads to (the supervised one included)
+
+
+def spread_points(points: np.ndarray, garment_ids: np.ndarray, index: np.ndarray,
+                  radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each sample, the supervised point ``index`` and the nearest points of its cloud
+    (``points`` (M, N, 3) m, ``garment_ids`` (M, N)) on the same garment within ``radius``
+    m of it (none when its garment is unknown), at most :data:`SPREAD_POINTS` in all:
+    indices (M, K) int64 (the supervised point first; padding repeats it) and weights
+    (M, K) float32 (1, padding 0)."""
+    m = len(index)
+    idx = np.repeat(np.asarray(index, dtype=np.int64)[:, None], SPREAD_POINTS, axis=1)
+    weight = np.zeros((m, SPREAD_POINTS), dtype=np.float32)
+    for i in range(m):
+        a = int(index[i])
+        if garment_ids[i, a] < 0:  # a point of no known garment spreads to nothing
+            weight[i, 0] = 1.0
+            continue
+        d = np.linalg.norm(points[i] - points[i, a], axis=1)
+        near = np.flatnonzero((d <= radius) & (garment_ids[i] == garment_ids[i, a]))
+        near = near[near != a]
+        near = near[np.argsort(d[near], kind="stable")][:SPREAD_POINTS - 1]
+        idx[i, 1:1 + len(near)] = near
+        weight[i, :1 + len(near)] = 1.0
+    return idx, weight
 
 
 def _cloud_ids(points: np.ndarray) -> np.ndarray:
@@ -138,6 +167,13 @@ class ShardDataset(Dataset):
     samples (label 255) raise :class:`DataError` unless ``require_labels=False``; label them
     with :meth:`set_labels`. Everything is loaded into memory up front (float32 clouds:
     48 KiB per 4096-point sample, twice that for adaptation samples).
+
+    ``label_radius`` > 0 (m) also gives each item ``spread_index`` (K,) int64 and
+    ``spread_weight`` (K,) float32: the supervised point and the cloud points of the same
+    garment within that distance of it (the nearest :data:`SPREAD_POINTS` of them), weight 1,
+    padded with weight 0. A grasp there attaches nearly the same particles (the gripper
+    takes everything within its ``grasp_radius``), so its outcome is nearly the same; the
+    trainer spreads the label over them. Held-out metrics still read the one point.
     """
 
     def __init__(
@@ -150,6 +186,7 @@ class ShardDataset(Dataset):
         *,
         scene: str | None = None,
         require_labels: bool = True,
+        label_radius: float = 0.0,
     ) -> None:
         self.root = pathlib.Path(root)
         self.kind = ModuleKind.parse(kind)
@@ -184,6 +221,12 @@ class ShardDataset(Dataset):
             ModuleKind.PICK: "pick_index",
             ModuleKind.PLACE: "place_index",
         }[self.kind]
+        if not (np.isfinite(label_radius) and 0.0 <= label_radius < 0.2):
+            raise ValueError(f"label_radius must be in [0, 0.2) m, got {label_radius}")
+        self.label_radius = float(label_radius)
+        self.spread = (spread_points(self.arrays["points"], self.arrays["garment_ids"],
+                                     self.arrays[self._target], self.label_radius)
+                       if self.label_radius > 0 else None)
 
     def __len__(self) -> int:
         return len(self.arrays["label"])
@@ -234,6 +277,9 @@ class ShardDataset(Dataset):
         }
         if self.kind is ModuleKind.PLACE:
             item["pick_index"] = torch.tensor(int(a["pick_index"][i]))
+        if self.spread is not None:
+            item["spread_index"] = torch.from_numpy(self.spread[0][i])
+            item["spread_weight"] = torch.from_numpy(self.spread[1][i])
         return item
 
 

@@ -144,6 +144,9 @@ class TrainConfig:
     random_place_pick: bool = False  # allow pick labels from random-place data
     # the retrieval precision that defines "high"
     calibration_precision: float = PAPER_CALIBRATION_PRECISION
+    # m: spread each label over the cloud points of the same garment this close to the
+    # supervised point (ShardDataset); 0: the paper's one point
+    label_radius: float = 0.0
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -166,6 +169,8 @@ class TrainConfig:
                              f"{self.weight_decay}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val fraction must be in [0, 1), got {self.val_fraction}")
+        if not (math.isfinite(self.label_radius) and 0.0 <= self.label_radius < 0.2):
+            raise ValueError(f"label radius must be in [0, 0.2) m, got {self.label_radius}")
         if not 0.0 < self.calibration_precision < 1.0:
             raise ValueError(f"calibration precision must be in (0, 1), got "
                              f"{self.calibration_precision}")
@@ -328,10 +333,13 @@ def _device(d: Device) -> torch.device:
 
 
 def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
-                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+                  device: torch.device, *, spread: bool = False
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Logit at each sample's supervised point, and its label.
 
-    Samples that share a cloud (``batch["cloud"]``) share one encoder pass.
+    Samples that share a cloud (``batch["cloud"]``) share one encoder pass. ``spread`` (and
+    a batch with ``spread_index``): logits (B, K) at each sample's spread points, for
+    :func:`_spread_loss`.
     """
     points = batch["points"]
     pick = batch.get("pick_index")
@@ -345,7 +353,21 @@ def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
         if len(first) < len(cloud):
             points, clouds = points[first], inverse.to(device)
     logits = model.logits(points.to(device, non_blocking=True), pick, clouds)
+    if spread and "spread_index" in batch:
+        return logits.gather(1, batch["spread_index"].to(device)), label
     return logits.gather(1, idx.view(-1, 1)).squeeze(1), label
+
+
+def _loss(logit: torch.Tensor, label: torch.Tensor,
+          weight: torch.Tensor | None) -> torch.Tensor:
+    """BCE over the batch; with spread points (``logit`` (B, K), ``weight`` (B, K)), each
+    sample's the mean over its points, so that a sample weighs the same however many
+    points it spreads to."""
+    if weight is None:
+        return F.binary_cross_entropy_with_logits(logit, label)
+    per_point = F.binary_cross_entropy_with_logits(
+        logit, label.view(-1, 1).expand_as(logit), reduction="none")
+    return ((per_point * weight).sum(1) / weight.sum(1)).mean()
 
 
 def _unique_first(ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -535,8 +557,9 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
         bar = tqdm(loader, desc=f"{cfg.module.value} epoch {epoch}/{cfg.epochs}",
                    disable=not cfg.progress, leave=False)
         for batch in bar:
-            logit, label = _batch_logits(model, batch, device)
-            loss = F.binary_cross_entropy_with_logits(logit, label)
+            logit, label = _batch_logits(model, batch, device, spread=True)
+            weight = batch.get("spread_weight")
+            loss = _loss(logit, label, None if weight is None else weight.to(device))
             if not torch.isfinite(loss):
                 # Diverged (or bad inputs got through): stop before the weights are stepped
                 # and before this epoch writes any checkpoint.
@@ -684,7 +707,8 @@ def train(cfg: TrainConfig) -> TrainResult:
                 "--random-place-pick to label picks by a random place's gain")
     kw = dict(kind=cfg.module, val_fraction=cfg.val_fraction, seed=cfg.seed, scene=cfg.scene,
               require_labels=cfg.retrieval_checkpoint is None)
-    train_set = ShardDataset(cfg.data, split=DataSplit.TRAIN, **kw)
+    train_set = ShardDataset(cfg.data, split=DataSplit.TRAIN, label_radius=cfg.label_radius,
+                             **kw)
     val_set = ShardDataset(cfg.data, split=DataSplit.VAL, **kw) if cfg.val_fraction > 0 else None
     if cfg.retrieval_checkpoint:
         if cfg.module is ModuleKind.RETRIEVAL:
@@ -763,6 +787,10 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"margin labels at the paper's fixed P_high threshold "
                         f"{PAPER_HIGH_THRESHOLD} instead of the retrieval checkpoint's "
                         "calibrated one")
+    p.add_argument("--label-radius", type=float_range(0.0, 0.19, "m"),
+                   default=default("label_radius"),
+                   help="spread each label over the points of the same garment within this "
+                        "many m of the supervised one (default %(default)s: that point only)")
     p.add_argument("--random-place-pick", action="store_true",
                    help="allow training the pick module on random-place data (not the "
                         "paper's pick label)")
@@ -801,7 +829,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             val_fraction=a.val_fraction, seed=a.seed, device=a.device, resume=a.resume,
             model_size=a.model_size, init_from=a.init_from,
             retrieval_checkpoint=a.retrieval_checkpoint, paper_threshold=a.paper_threshold,
-            random_place_pick=a.random_place_pick, progress=not a.no_progress)
+            random_place_pick=a.random_place_pick, label_radius=a.label_radius,
+            progress=not a.no_progress)
         check_train_inputs(cfg, online=a.online)  # before any data is read or any step taken
         if a.online:
             return _main_online(a, cfg)

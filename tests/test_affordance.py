@@ -450,6 +450,51 @@ def test_samples_of_one_cloud_share_a_forward_pass(tmp_path, rng):
     torch.testing.assert_close(grouped, plain, rtol=1e-5, atol=1e-5)
 
 
+def test_a_label_spreads_to_the_near_points_of_its_own_garment_only(tmp_path, rng):
+    # A line of points 1 cm apart, garments alternating in blocks of 4: a grasp at point 10
+    # (garment 0, block 8-11) spreads within 2.5 cm to 8, 9 and 11; 12 is as near but
+    # garment 1's.
+    n = 96  # the tiny encoder wants 64 or more
+    pts = np.zeros((n, 3), np.float32)
+    pts[:, 0] = 0.01 * np.arange(n)
+    gid = ((np.arange(n) // 4) % 2).astype(np.int16)
+    root = tmp_path / "ds"
+    with D.ShardWriter(root, "retrieval", shard_size=64) as w:
+        for pile, (a, unknown) in enumerate([(10, False), (10, True)]):
+            g = gid.copy()
+            if unknown:
+                g[a] = -1
+            w.add(D.RetrievalSample(pts, g, ["tshirt", "scarf"], pts[a], 1, "sofa", pile))
+    plain = DS.ShardDataset(root, "retrieval", "all")
+    assert "spread_index" not in plain[0]
+    with pytest.raises(ValueError, match="label_radius"):
+        DS.ShardDataset(root, "retrieval", "all", label_radius=float("nan"))
+    with pytest.raises(ValueError, match="label radius"):
+        T.TrainConfig(label_radius=-0.01)
+    ds = DS.ShardDataset(root, "retrieval", "all", label_radius=0.025)
+    item = ds[0]
+    spread = item["spread_index"][item["spread_weight"] > 0].tolist()
+    assert spread[0] == 10 and sorted(spread) == [8, 9, 10, 11]
+    assert item["spread_index"].shape == (DS.SPREAD_POINTS,)
+    # A point of no known garment spreads to nothing.
+    assert ds[1]["spread_index"][ds[1]["spread_weight"] > 0].tolist() == [10]
+
+    # The loss weighs each sample once, whatever its spread: all-equal logits per sample
+    # give the one-point loss.
+    logit = torch.tensor([[0.3] * 4 + [5.0] * 12, [-1.0] + [7.0] * 15])
+    weight = torch.tensor([[1.0] * 4 + [0.0] * 12, [1.0] + [0.0] * 15])
+    label = torch.tensor([1.0, 0.0])
+    torch.testing.assert_close(T._loss(logit, label, weight),
+                               T._loss(torch.tensor([0.3, -1.0]), label, None))
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    model = build_model("retrieval", RetrievalNetConfig.tiny()).eval()
+    with torch.no_grad():
+        spread_logits, _ = T._batch_logits(model, batch, torch.device("cpu"), spread=True)
+        one, _ = T._batch_logits(model, batch, torch.device("cpu"))
+    assert spread_logits.shape == (2, DS.SPREAD_POINTS)
+    torch.testing.assert_close(spread_logits[:, 0], one)
+
+
 # --------------------------------------------------------------------------- training
 
 
