@@ -5,6 +5,8 @@ piles in the simulator; every executed retrieval becomes a labelled sample and t
 go into a hard-example buffer. Training batches then mix ``failures_per_batch`` samples from
 the buffer with ``offline_per_batch`` offline samples (64 + 64 in the paper), so the model
 keeps what the random-strategy data taught it while fixing where it is confidently wrong.
+The offline samples come as whole clouds (a pile state's labels together, as the offline
+epochs batch them), and a batch encodes each distinct cloud once.
 
 The ``P_high`` threshold (:func:`~.modules.calibrate_high_threshold`) moves as the model
 does: with a ``calibration_set`` (held-out piles) it is recalibrated after every round;
@@ -93,7 +95,45 @@ class HardBuffer:
         return len(self.items)
 
     def sample(self, k: int, rng: np.random.Generator) -> list[tuple[np.ndarray, int, float]]:
-        return [self.items[i] for i in rng.integers(len(self.items), size=k)]
+        return [self.items[i] for i in self.sample_indices(k, rng)]
+
+    def sample_indices(self, k: int, rng: np.random.Generator) -> np.ndarray:
+        """``k`` positions in :attr:`items`, drawn with replacement."""
+        return rng.integers(len(self.items), size=k)
+
+
+def offline_draw(offline: Dataset, k: int, rng: np.random.Generator) -> list[int]:
+    """About ``k`` offline samples for one batch: whole clouds in a random order until ``k``
+    or more (a dataset with ``cloud_ids``, as the offline epochs batch it, so that the batch
+    encodes a few clouds, not ``k``), else ``k`` samples drawn with replacement."""
+    if k == 0 or len(offline) == 0:
+        return []
+    cloud_ids = getattr(offline, "cloud_ids", None)
+    if cloud_ids is None:
+        return [int(i) for i in rng.integers(len(offline), size=k)]
+    picked: list[int] = []
+    for c in rng.permutation(np.unique(cloud_ids)):
+        picked.extend(np.flatnonzero(cloud_ids == c).tolist())
+        if len(picked) >= k:
+            break
+    return picked
+
+
+def batch_tensors(samples: list[tuple[object, np.ndarray, int, float]]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``samples`` (key, points (N, 3), index, label), the key the same for samples of one
+    cloud -> each distinct cloud once (U, N, 3), each sample's cloud (B,), index (B,) and
+    label (B,): what :meth:`~.modules.AffordanceModel.logits` takes to encode a cloud once."""
+    keys: dict[object, int] = {}
+    distinct, clouds = [], []
+    for key, points, *_ in samples:
+        if key not in keys:
+            keys[key] = len(distinct)
+            distinct.append(np.asarray(points, np.float32))
+        clouds.append(keys[key])
+    return (torch.as_tensor(np.stack(distinct)), torch.as_tensor(clouds),
+            torch.as_tensor([s[2] for s in samples]),
+            torch.as_tensor([s[3] for s in samples], dtype=torch.float32))
 
 
 def run_policy_episodes(model, env, pile_seeds, on_sample: Callable) -> list[dict]:
@@ -162,17 +202,24 @@ def online_train(
         model.train()
         losses = []
         for _ in range(cfg.steps_per_round):
-            items = buffer.sample(cfg.failures_per_batch, rng) if len(buffer) else []
-            picks = rng.integers(len(offline), size=cfg.offline_per_batch) if len(offline) else []
-            for i in picks:
-                s = offline[int(i)]
-                items.append((np.asarray(s["points"]), int(s["index"]), float(s["label"])))
-            if not items:
+            # Each distinct cloud is encoded once (a failure drawn twice, the samples of one
+            # offline pile state): without that a step encoded 128 clouds, and a round of 50
+            # steps took most of the online stage's time on a CPU.
+            samples = []
+            if len(buffer):
+                for i in buffer.sample_indices(cfg.failures_per_batch, rng):
+                    points, index, label = buffer.items[int(i)]
+                    samples.append((("failure", int(i)), points, index, label))
+            cloud_ids = getattr(offline, "cloud_ids", None)
+            for i in offline_draw(offline, cfg.offline_per_batch, rng):
+                s = offline[i]
+                key = ("offline", int(cloud_ids[i]) if cloud_ids is not None else i)
+                samples.append((key, np.asarray(s["points"]), int(s["index"]),
+                                float(s["label"])))
+            if not samples:
                 break
-            points = torch.as_tensor(np.stack([it[0] for it in items]))
-            index = torch.as_tensor([it[1] for it in items]).view(-1, 1)
-            label = torch.as_tensor([it[2] for it in items], dtype=torch.float32)
-            logit = model.logits(points).gather(1, index).squeeze(1)
+            points, clouds, index, label = batch_tensors(samples)
+            logit = model.logits(points, None, clouds).gather(1, index.view(-1, 1)).squeeze(1)
             loss = F.binary_cross_entropy_with_logits(logit, label)
             opt.zero_grad(set_to_none=True)
             loss.backward()

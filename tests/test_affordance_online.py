@@ -69,3 +69,35 @@ def test_online_round_trains_on_its_failures(ti_cpu, tmp_path):
         for a, b in zip(before.state_dict().values(), reloaded.state_dict().values())
     )
     assert changed  # the optimiser really stepped
+
+
+def test_an_online_batch_encodes_each_cloud_once():
+    from affordance.online import batch_tensors, offline_draw
+
+    rng = np.random.default_rng(0)
+    clouds = [rng.random((96, 3)).astype(np.float32) for _ in range(3)]
+    samples = [("a", clouds[0], 5, 0.0), ("b", clouds[1], 7, 1.0), ("a", clouds[0], 9, 1.0),
+               ("c", clouds[2], 1, 0.0)]
+    points, which, index, label = batch_tensors(samples)
+    assert points.shape == (3, 96, 3) and which.tolist() == [0, 1, 0, 2]
+    assert index.tolist() == [5, 7, 9, 1] and label.tolist() == [0.0, 1.0, 1.0, 0.0]
+    torch.testing.assert_close(points[which[3]], torch.from_numpy(clouds[2]))
+    # Encoding once per cloud gives the logits of encoding every sample's own copy.
+    model = build_model(ModuleKind.RETRIEVAL, RetrievalNetConfig.tiny()).eval()
+    with torch.no_grad():
+        once = model.logits(points, None, which).gather(1, index.view(-1, 1)).squeeze(1)
+        each = model.logits(torch.stack([torch.from_numpy(s[1]) for s in samples])).gather(
+            1, index.view(-1, 1)).squeeze(1)
+    torch.testing.assert_close(once, each, rtol=1e-5, atol=1e-5)
+
+    # Offline samples come as whole clouds until the asked count is reached.
+    class Clouds(list):
+        cloud_ids = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+
+    picked = offline_draw(Clouds(range(9)), 4, rng)
+    ids = Clouds.cloud_ids[picked]
+    assert len(picked) >= 4 and len(set(picked)) == len(picked)
+    for c in set(ids.tolist()):  # each drawn cloud whole
+        assert set(np.flatnonzero(Clouds.cloud_ids == c)) <= set(picked)
+    assert len(offline_draw(list(range(9)), 5, rng)) == 5  # no cloud ids: samples
+    assert offline_draw(Clouds(range(9)), 0, rng) == []
