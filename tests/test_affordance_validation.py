@@ -88,8 +88,8 @@ def test_non_finite_loss_stops_with_one_line_and_no_checkpoint(tmp_path, capsys,
     root = _dataset(tmp_path / "ds")
     real = T._batch_logits
 
-    def diverging(model, batch, device):
-        logit, label = real(model, batch, device)
+    def diverging(model, batch, device, **kw):
+        logit, label = real(model, batch, device, **kw)
         return logit * float("nan"), label
 
     monkeypatch.setattr(T, "_batch_logits", diverging)
