@@ -137,11 +137,19 @@ def batch_tensors(samples: list[tuple[object, np.ndarray, int, float]]
 
 
 def run_policy_episodes(model, env, pile_seeds, on_sample: Callable) -> list[dict]:
-    """Greedy retrieval episodes; ``on_sample(points, index, label)`` for every retrieval."""
+    """Greedy retrieval episodes; ``on_sample(points, index, label)`` for every retrieval.
+    A seed that gives no acceptable pile is recorded as skipped (``"skipped"``: why), as
+    the evaluation and the collector do, not raised."""
+    from scenes.pile import PileError
+
     stats = []
     model.eval()
     for seed in pile_seeds:
-        obs = env.reset(seed=int(seed))
+        try:
+            obs = env.reset(seed=int(seed))
+        except PileError as e:
+            stats.append({"pile_seed": int(seed), "skipped": str(e)})
+            continue
         retrieved = 0
         while not env.done:
             with torch.no_grad():
@@ -199,6 +207,7 @@ def online_train(
         executed.clear()
         round_seeds = seeds[r * cfg.episodes_per_round : (r + 1) * cfg.episodes_per_round]
         episodes = run_policy_episodes(model, env, round_seeds, on_sample)
+        built = [e for e in episodes if "skipped" not in e]
         model.train()
         losses = []
         for _ in range(cfg.steps_per_round):
@@ -236,7 +245,9 @@ def online_train(
         row = {
             "round": r + 1, "step": step, "retrievals": len(executed),
             "success_rate": float(np.mean(executed)) if executed else float("nan"),
-            "retrieved_per_episode": float(np.mean([e["retrieved"] for e in episodes])),
+            "retrieved_per_episode": float(np.mean([e["retrieved"] for e in built]))
+            if built else float("nan"),
+            "skipped_piles": len(episodes) - len(built),
             "buffer": len(buffer), "loss": float(np.mean(losses)) if losses else float("nan"),
             "high_threshold": None if model.calibration is None else model.calibration.threshold,
         }  # fmt: skip

@@ -101,3 +101,32 @@ def test_an_online_batch_encodes_each_cloud_once():
         assert set(np.flatnonzero(Clouds.cloud_ids == c)) <= set(picked)
     assert len(offline_draw(list(range(9)), 5, rng)) == 5  # no cloud ids: samples
     assert offline_draw(Clouds(range(9)), 0, rng) == []
+
+
+def test_a_seed_without_an_acceptable_pile_is_skipped_not_raised():
+    from types import SimpleNamespace
+
+    from affordance.online import run_policy_episodes
+    from scenes.pile import PileError
+
+    class OneRetrievalEnv:
+        """Seed 1 gives no acceptable pile; every other pile is done after one retrieval."""
+
+        def reset(self, seed):
+            if seed == 1:
+                raise PileError("no acceptable pile")
+            self.done = False
+            return SimpleNamespace(points=np.random.default_rng(seed).random(
+                (96, 3)).astype(np.float32))
+
+        def retrieve(self, point):
+            self.done = True
+            return SimpleNamespace(success=True)
+
+    model = build_model(ModuleKind.RETRIEVAL, RetrievalNetConfig.tiny())
+    seen = []
+    stats = run_policy_episodes(model, OneRetrievalEnv(), [0, 1, 2],
+                                lambda p, i, label: seen.append(label))
+    assert [s["pile_seed"] for s in stats] == [0, 1, 2]
+    assert "no acceptable pile" in stats[1]["skipped"]
+    assert [s.get("retrieved") for s in stats] == [1, None, 1] and seen == [1.0, 1.0]
