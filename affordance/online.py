@@ -216,7 +216,11 @@ def online_train(
             # steps took most of the online stage's time on a CPU.
             samples = []
             if len(buffer):
-                for i in buffer.sample_indices(cfg.failures_per_batch, rng):
+                # Without replacement: 64 draws from a buffer of 5 repeated each failure
+                # ~13 times a batch, and 100 such steps took the sofa's module from 0.775
+                # to 0.603 (stop 34).
+                k = min(cfg.failures_per_batch, len(buffer))
+                for i in rng.choice(len(buffer), size=k, replace=False):
                     points, index, label = buffer.items[int(i)]
                     samples.append((("failure", int(i)), points, index, label))
             cloud_ids = getattr(offline, "cloud_ids", None)
