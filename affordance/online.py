@@ -95,11 +95,7 @@ class HardBuffer:
         return len(self.items)
 
     def sample(self, k: int, rng: np.random.Generator) -> list[tuple[np.ndarray, int, float]]:
-        return [self.items[i] for i in self.sample_indices(k, rng)]
-
-    def sample_indices(self, k: int, rng: np.random.Generator) -> np.ndarray:
-        """``k`` positions in :attr:`items`, drawn with replacement."""
-        return rng.integers(len(self.items), size=k)
+        return [self.items[i] for i in rng.integers(len(self.items), size=k)]
 
 
 def offline_draw(offline: Dataset, k: int, rng: np.random.Generator) -> list[int]:
@@ -203,6 +199,7 @@ def online_train(
         if label == 0.0:
             buffer.add(points, index, label)
 
+    offline_clouds = getattr(offline, "cloud_ids", None)
     for r in range(cfg.rounds):
         executed.clear()
         round_seeds = seeds[r * cfg.episodes_per_round : (r + 1) * cfg.episodes_per_round]
@@ -223,10 +220,9 @@ def online_train(
                 for i in rng.choice(len(buffer), size=k, replace=False):
                     points, index, label = buffer.items[int(i)]
                     samples.append((("failure", int(i)), points, index, label))
-            cloud_ids = getattr(offline, "cloud_ids", None)
             for i in offline_draw(offline, cfg.offline_per_batch, rng):
                 s = offline[i]
-                key = ("offline", int(cloud_ids[i]) if cloud_ids is not None else i)
+                key = ("offline", int(offline_clouds[i]) if offline_clouds is not None else i)
                 samples.append((key, np.asarray(s["points"]), int(s["index"]),
                                 float(s["label"])))
             if not samples:

@@ -339,7 +339,7 @@ def _batch_logits(model: AffordanceModel, batch: Mapping[str, torch.Tensor],
 
     Samples that share a cloud (``batch["cloud"]``) share one encoder pass. ``spread`` (and
     a batch with ``spread_index``): logits (B, K) at each sample's spread points, for
-    :func:`_spread_loss`.
+    :func:`_loss`.
     """
     points = batch["points"]
     pick = batch.get("pick_index")
