@@ -337,6 +337,13 @@ def test_summary_counts_retrievals():
     assert s["success_rate"] == pytest.approx(0.5) and s["failed_adaptations"] == 1
     assert s["failure_reasons"] == {"adaptation_out_of_pile": 1, "others_dragged_out": 1}
     assert s["adaptation_failures"] == {"adaptation_out_of_pile": 1, "nothing_grasped": 1}
+    # A pick-and-place during which the simulation diverged ends its episode too: a
+    # failed attempt, as a diverged retrieval is.
+    eps.append({"steps": [{"kind": "pick_place", "success": False, "reason": "diverged",
+                           "rounds": 1}], "retrieved": 0, "end": "diverged"})
+    s = summarise(eps)
+    assert (s["successes"], s["attempts"], s["failed_adaptations"]) == (2, 5, 2)
+    assert s["failure_reasons"]["diverged"] == 1
 
 
 def test_episode_ends_when_nothing_is_visible():

@@ -13,7 +13,8 @@ import numpy as np
 
 from ..policy import Action, ActionKind, AffordancePolicy, Policy
 
-__all__ = ["EpisodeEnd", "run_episode", "failed_adaptation", "policy_rng"]
+__all__ = ["EpisodeEnd", "run_episode", "failed_adaptation", "adaptation_ended_episode",
+           "policy_rng"]
 
 
 def policy_rng(seed: int, scene: str, episode: int) -> np.random.Generator:
@@ -114,3 +115,14 @@ def failed_adaptation(step: Mapping[str, Any]) -> bool:
     from scenes.judge import OutcomeReason
 
     return step["kind"] == "pick_place" and OutcomeReason(step["reason"]).failed_adaptation
+
+
+def adaptation_ended_episode(step: Mapping[str, Any]) -> bool:
+    """A pick-and-place that ended its episode: judged failed, or the simulation diverged
+    during it. Either is a failed attempt of the policy's (a diverged retrieval is one too);
+    counting only the judged ones left an adaptation policy's divergences out of its
+    success rate (5 of the sofa's 113 `full` attempts, stop 35)."""
+    from scenes.judge import OutcomeReason
+
+    return failed_adaptation(step) or (step["kind"] == "pick_place"
+                                       and step["reason"] == OutcomeReason.DIVERGED.value)

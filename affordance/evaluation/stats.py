@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .episodes import EpisodeEnd, failed_adaptation
+from .episodes import EpisodeEnd, adaptation_ended_episode
 
 __all__ = ["Z95", "wilson_interval", "summarise", "timing"]
 
@@ -35,11 +35,12 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 def summarise(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Success rate (with its Wilson interval) and the other metrics over episodes.
 
-    Attempts are retrievals and failed adaptations (each ends its episode): the success
-    rate is successful retrievals over attempts."""
+    Attempts are retrievals and the adaptations that ended their episode, judged failed
+    or diverged (a diverged retrieval is a failed attempt too): the success rate is
+    successful retrievals over attempts."""
     retrievals = [s for e in episodes for s in e["steps"] if s["kind"] == "retrieve"]
     adaptations = [s for e in episodes for s in e["steps"] if s["kind"] == "pick_place"]
-    failed_adaptations = [s for s in adaptations if failed_adaptation(s)]
+    failed_adaptations = [s for s in adaptations if adaptation_ended_episode(s)]
     attempts = retrievals + failed_adaptations
     n, k = len(attempts), sum(s["success"] for s in retrievals)
     lo, hi = wilson_interval(k, n)
