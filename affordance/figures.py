@@ -84,10 +84,11 @@ def affordance_heatmaps(rows: Sequence[tuple[str, Any]], path: os.PathLike | str
                             vmin=0.0, vmax=1.0)
             best = int(np.argmax(scores))
             ax.scatter(*uv[best], s=120, facecolors="none", edgecolors="red", linewidths=1.5)
-            extra = f", P_high {maps.p_high:.2f}" if col == "retrieval" else ""
+            # On a line of its own: on one line the retrieval title ran into the pick's.
+            extra = f"\nP_high {maps.p_high:.2f}" if col == "retrieval" else ""
             # The colour scale is fixed to [0, 1] (maps compare across panels and runs);
             # the title gives the range the scores actually span.
-            ax.set_title(f"{col} (range [{scores.min():.4f}, {scores.max():.4f}]{extra})",
+            ax.set_title(f"{col} (range [{scores.min():.4f}, {scores.max():.4f}]){extra}",
                          fontsize=10)
             if col == "place" and maps.pick_index is not None:
                 ax.scatter(*uv[maps.pick_index], s=80, marker="x", c="white")
