@@ -94,8 +94,11 @@ class HardBuffer:
     def __len__(self) -> int:
         return len(self.items)
 
-    def sample(self, k: int, rng: np.random.Generator) -> list[tuple[np.ndarray, int, float]]:
-        return [self.items[i] for i in rng.integers(len(self.items), size=k)]
+    def draw(self, k: int, rng: np.random.Generator) -> np.ndarray:
+        """Positions in :attr:`items` of ``min(k, len(self))`` failures, without
+        replacement: 64 draws from a buffer of 5 repeated each failure ~13 times a batch,
+        and 100 such steps took the sofa's module from 0.775 to 0.603 (stop 34)."""
+        return rng.choice(len(self.items), size=min(k, len(self.items)), replace=False)
 
 
 def offline_draw(offline: Dataset, k: int, rng: np.random.Generator) -> list[int]:
@@ -213,11 +216,7 @@ def online_train(
             # steps took most of the online stage's time on a CPU.
             samples = []
             if len(buffer):
-                # Without replacement: 64 draws from a buffer of 5 repeated each failure
-                # ~13 times a batch, and 100 such steps took the sofa's module from 0.775
-                # to 0.603 (stop 34).
-                k = min(cfg.failures_per_batch, len(buffer))
-                for i in rng.choice(len(buffer), size=k, replace=False):
+                for i in buffer.draw(cfg.failures_per_batch, rng):
                     points, index, label = buffer.items[int(i)]
                     samples.append((("failure", int(i)), points, index, label))
             for i in offline_draw(offline, cfg.offline_per_batch, rng):

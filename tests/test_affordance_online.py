@@ -14,8 +14,9 @@ def test_hard_buffer_keeps_the_most_recent():
     for k in range(5):
         buf.add(np.full((4, 3), k, np.float32), k, 0.0)
     assert len(buf) == 3 and [it[1] for it in buf.items] == [2, 3, 4]
-    picks = buf.sample(10, np.random.default_rng(0))
-    assert len(picks) == 10 and {p[1] for p in picks} <= {2, 3, 4}
+    picks = [buf.items[i] for i in buf.draw(10, np.random.default_rng(0))]
+    assert len(picks) == 3 and {p[1] for p in picks} == {2, 3, 4}  # each failure once
+    assert len(buf.draw(2, np.random.default_rng(0))) == 2
 
 
 def test_online_config_is_validated():
