@@ -15,7 +15,7 @@ from collections.abc import Iterator, Sequence
 from .collect_config import Backend, CollectConfig, CollectError
 from .collect_job import PILE_TRIES, PileJob, PileResult, collect_pile_retried, init_pool_worker
 
-__all__ = ["RAY_HINT", "ray_init", "run_piles"]
+__all__ = ["RAY_HINT", "as_finished", "ray_init", "run_piles"]
 
 RAY_HINT = 'the ray backend needs Ray: pip install "taichi-garment[ray]"'
 
@@ -50,13 +50,33 @@ def _run_pool(jobs: Sequence[PileJob], workers: int) -> Iterator[PileResult]:
     pool = ctx.Pool(min(workers, len(jobs)), initializer=init_pool_worker,
                     initargs=(jobs[0].arch, jobs[0].threads))
     try:
-        # chunksize 1: a worker holds one pile at a time, so an interruption loses at most
-        # one pile per worker.
-        yield from pool.imap_unordered(collect_pile_retried, jobs, chunksize=1)
+        yield from as_finished(pool, collect_pile_retried, jobs)
         pool.close()
     finally:
         pool.terminate()
         pool.join()
+
+
+#: s, the longest the parent waits for a pile's result without looking at its signals.
+POLL_S = 0.5
+
+
+def as_finished(pool, fn, items, poll: float = POLL_S) -> Iterator:
+    """``fn`` of each of ``items`` in ``pool``, yielded as they finish, one at a time per
+    worker (an interruption loses at most one pile per worker).
+
+    The wait is cut into slices of ``poll`` s. A wait with no timeout never returned for a
+    Ctrl-C: the kernel may hand a process's SIGINT to any of its threads, often one of the
+    pool's own, and the main thread only runs Python's handler once its lock wait returns
+    (a 2-worker collection went on for minutes after Ctrl-C)."""
+    results = pool.imap_unordered(fn, items, chunksize=1)
+    while True:
+        try:
+            yield results.next(timeout=poll)
+        except multiprocessing.TimeoutError:
+            continue
+        except StopIteration:
+            return
 
 
 def ray_init(address: str | None):

@@ -158,3 +158,33 @@ def test_version_1_shards_are_still_read(tmp_path):
     ds = DS.ShardDataset(root, "retrieval", split="all")
     assert sorted(ds.arrays["pile_seed"].tolist()) == [11, 11, 11, 12, 12]
     assert DS.main(["stats", str(root)]) == 0
+
+
+def test_a_pool_collection_stops_on_ctrl_c_delivered_to_any_thread():
+    """Ctrl-C while the parent waits for piles: the kernel may hand SIGINT to one of the
+    pool's threads; the parent must still raise KeyboardInterrupt (it went on for minutes
+    with a wait that had no timeout). SIGINT is blocked in the main thread here, so it
+    lands on another one, as it did."""
+    import multiprocessing
+    import os
+    import signal
+    import threading
+    import time
+
+    from affordance.collect_backends import as_finished
+
+    pool = multiprocessing.get_context("spawn").Pool(2)
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()  # before the mask: this thread may take the signal
+    start = time.perf_counter()
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            for _ in as_finished(pool, time.sleep, [60.0, 60.0], poll=0.2):
+                pass
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        timer.cancel()
+        pool.terminate()
+        pool.join()
+    assert time.perf_counter() - start < 10.0
