@@ -70,14 +70,48 @@ FArr = ti.types.ndarray(dtype=ti.f32, ndim=1)
 IArr = ti.types.ndarray(dtype=ti.i32, ndim=1)
 IArr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 Vec3Arr2 = ti.types.ndarray(dtype=vec3, ndim=2)
+Vec4Arr2 = ti.types.ndarray(dtype=ti.math.vec4, ndim=2)
 
 
 @ti.func
 def _handle_point(a, attach: ti.template(), attach_offset: ti.template(),
                   handles: ti.template(), alpha):
-    """Where grasped particle a is (m) at the fraction ``alpha`` of the frame."""
+    """Where grasped particle a is held (m) at the fraction ``alpha`` of the frame.
+    ``handles`` (2, grippers) vec4: each gripper's position (m) and grip (see
+    :func:`_grip`) at the frame's start and end."""
     k = attach[a]
-    return handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha + attach_offset[a]
+    p = handles[0, k] * (1.0 - alpha) + handles[1, k] * alpha
+    return vec3(p[0], p[1], p[2]) + attach_offset[a]
+
+
+@ti.func
+def _grip(a, attach: ti.template(), handles: ti.template(), alpha):
+    """The stiffness (N/m) tying grasped particle a to its handle point at the fraction
+    ``alpha`` of the frame; negative: a rigid grasp (infinite mass, the handle's
+    velocity, see :meth:`Gripper.grip`)."""
+    k = attach[a]
+    return handles[0, k][3] * (1.0 - alpha) + handles[1, k][3] * alpha
+
+
+@ti.func
+def _pull_to_handle(
+    i, x: ti.template(), w: ti.template(), attach: ti.template(),
+    attach_offset: ti.template(), handles: ti.template(), alpha, inv_h2,
+):
+    """A compliant grasp: grasped particle i, a free particle, is pulled towards its
+    handle point by a zero-length XPBD spring of stiffness :func:`_grip` (compliance
+    1/stiffness, ``inv_h2`` 1/s^2).
+
+    Why not rigid: a rigid grasp pushes whatever is in its way with unbounded force, and
+    a carry crushed cloth against the pile (edges at 5-50 % of their rest length, tens
+    of joules held in one garment's springs); let go, that strain resolved within a few
+    substeps and threw garments metres up (a quarter of random sofa pick-and-places)."""
+    if attach[i] >= 0 and w[i] > 0.0:
+        stiffness = _grip(i, attach, handles, alpha)
+        if stiffness > 0.0:
+            pull = w[i] * stiffness / (w[i] * stiffness + inv_h2)
+            target = _handle_point(i, attach, attach_offset, handles, alpha)
+            x[i] = x[i] + (target - x[i]) * pull
 
 
 @ti.func
@@ -88,12 +122,14 @@ def _predict(
 ):
     """Explicit prediction x* = x + h v + h^2 g, kept in ``x_pred`` (m); a grasped
     particle follows its gripper (handle interpolated by ``alpha`` in [0,1] across the
-    frame) with infinite mass and the handle's velocity."""
+    frame) with infinite mass and the handle's velocity; under a compliant grasp
+    (:func:`_grip` >= 0) it is predicted as a free particle, and
+    :func:`_pull_to_handle` pulls it to its handle point."""
     x_prev[i] = x[i]
     if enabled[i] == 0:
         w[i] = 0.0
         v[i] = vec3(0.0)
-    elif attach[i] >= 0:
+    elif attach[i] >= 0 and _grip(i, attach, handles, alpha) < 0.0:
         x[i] = _handle_point(i, attach, attach_offset, handles, alpha)
         v[i] = (x[i] - x_prev[i]) * inv_h
         w[i] = 0.0
@@ -888,7 +924,7 @@ def substep_colored(
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
-    handles: Vec3Arr2,
+    handles: Vec4Arr2,
     tether: IArr,
     tether_length: FArr,
     pairs: IVec2Arr,
@@ -951,6 +987,7 @@ def substep_colored(
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
         for i in x:
             _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
+            _pull_to_handle(i, x, w, attach, attach_offset, handles, alpha, inv_h2)
         if ti.static(it >= contact_from):
             for b in range(boxes.shape[1]):
                 _add_seen(b, it > contact_from, x, x_build, enabled, spread, spread_starts,
@@ -1045,6 +1082,7 @@ def _substep_blocks(
                 _project_spring(s, x, x_prev, w, pairs, params, lam, inv_h2, h, it == 0)
             for i in range(blocks[b][0], blocks[b + 1][0]):
                 _tether(i, x, w, tether, tether_length, attach, attach_offset, handles, alpha)
+                _pull_to_handle(i, x, w, attach, attach_offset, handles, alpha, inv_h2)
         ti.loop_config(serialize=True)
         for _ in range(1):
             for s in range(blocks[num_blocks][1], blocks[num_blocks + 1][1]):
@@ -1098,7 +1136,7 @@ def substep_partitioned(
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
-    handles: Vec3Arr2,
+    handles: Vec4Arr2,
     tether: IArr,
     tether_length: FArr,
     pairs: IVec2Arr,
@@ -1217,7 +1255,7 @@ def step_frame_serial(
     enabled: IArr,
     attach: IArr,
     attach_offset: Vec3Arr,
-    handles: Vec3Arr2,
+    handles: Vec4Arr2,
     tether: IArr,
     tether_length: FArr,
     pairs: IVec2Arr,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 
 import numpy as np
 import taichi as ti
@@ -168,10 +169,11 @@ class State:
 
 @dataclasses.dataclass
 class Gripper:
-    """A kinematic handle that carries the particles it grasped (rigid translation).
+    """A kinematic handle that carries the particles it grasped (rigid translation), or,
+    with a grasp stiffness, pulls them along by springs.
 
-    The handle moves through its waypoints at ``speed`` m/s; attached particles keep their
-    offset from the handle. Use through :class:`Control`.
+    The handle moves through its waypoints at ``speed`` m/s; attached particles keep (or
+    are pulled towards) their offset from the handle. Use through :class:`Control`.
     """
 
     index: int
@@ -179,6 +181,25 @@ class Gripper:
     waypoints: list = dataclasses.field(default_factory=list)
     speed: float = 0.3
     active: bool = False
+    stiffness: float | None = None
+    """Stiffness [N/m] of the grasp in progress, shared by its particles (each tied to its
+    handle point by stiffness / held particles); None: rigid (``Control.grasp``)."""
+    held_count: int = 0
+    """Particles the grasp in progress holds."""
+    release_time: float = 0.0
+    """Length [s] of the release in progress (``Control.release(duration=...)``); 0: none."""
+    release_elapsed: float = 0.0
+    """Time [s] of the release in progress that has passed."""
+
+    def grip(self) -> float:
+        """Stiffness [N/m] tying each grasped particle to its handle point now, falling
+        linearly to 0 over a release; -1 for a rigid grasp (see ``kernels._grip``)."""
+        if self.stiffness is None:
+            return -1.0
+        per_particle = self.stiffness / max(self.held_count, 1)
+        if self.release_time <= 0.0:
+            return per_particle
+        return per_particle * max(0.0, 1.0 - self.release_elapsed / self.release_time)
 
     @property
     def moving(self) -> bool:
@@ -214,7 +235,9 @@ class Control:
         self.no_tether_d = ti.ndarray(ti.i32, shape=n)
         self.no_tether_d.fill(-1)
         self.enabled_d = ti.ndarray(ti.i32, shape=n)
-        self.handle_d = ti.ndarray(ti.math.vec3, shape=(2, MAX_GRIPPERS))
+        # Each gripper's handle position [m] and grip (Gripper.grip, N/m) at the frame's
+        # start and end, shape (2, MAX_GRIPPERS) vec4.
+        self.handle_d = ti.ndarray(ti.math.vec4, shape=(2, MAX_GRIPPERS))
         self._dirty = True
 
     # Garments ---------------------------------------------------------------------------
@@ -236,7 +259,7 @@ class Control:
         return g
 
     def grasp(self, gripper: Gripper, state: State, point, radius: float, *,
-              between_surfaces: bool = False) -> np.ndarray:
+              between_surfaces: bool = False, stiffness: float | None = None) -> np.ndarray:
         """Attach every enabled particle within ``radius`` m of ``point`` (any garment).
 
         ``between_surfaces``: ``radius`` is a distance between cloth surfaces, not between
@@ -247,9 +270,16 @@ class Control:
         thickness (as :func:`scenes.judge.support_relation` adds the contact radii; the
         pair distance is the solver's, ``kernels._pair_distance``).
 
+        ``stiffness``: None, a rigid grasp (the particles follow the handle with infinite
+        mass); else N/m, a compliant one: each particle is a free particle tied to its
+        handle point by a spring of ``stiffness`` / (particles held), so the grasp
+        yields where a rigid one would crush cloth (see ``kernels._pull_to_handle``).
+
         The handle jumps to ``point``. Returns the attached particle indices.
         """
         radius = as_positive(radius, "grasp radius")
+        if stiffness is not None:
+            stiffness = as_positive(stiffness, "grasp stiffness", "N/m")
         point = np.asarray(point, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(point)):
             raise ValueError("grasp point must be finite")
@@ -265,18 +295,36 @@ class Control:
         self.release(gripper)
         gripper.position = point.copy()
         gripper.active = near.size > 0
+        gripper.stiffness, gripper.held_count = stiffness, int(near.size)
         self.attach[near] = gripper.index
         self.attach_offset[near] = (x[near] - point).astype(np.float32)
         self.grasp_positions = x.astype(np.float32)
         self._dirty = True
         return near
 
-    def release(self, gripper: Gripper) -> None:
+    def release(self, gripper: Gripper, duration: float = 0.0) -> None:
+        """Let go of the grasped particles: at once, or, for a compliant grasp, loosening
+        it linearly over ``duration`` s of simulated time (tethers go at once); then they
+        are detached. A rigid grasp lets go at once."""
+        duration = float(duration)
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise ValueError(f"release duration must be a finite number of s >= 0, got {duration}")
+        if duration > 0.0 and gripper.active and gripper.stiffness is not None:
+            gripper.release_time, gripper.release_elapsed = duration, 0.0
+            self._dirty = True  # the tethers go
+            return
         held = self.attach == gripper.index
         self.attach[held] = -1
         self.attach_offset[held] = 0.0
         gripper.active = False
+        gripper.release_time = gripper.release_elapsed = 0.0
+        gripper.stiffness, gripper.held_count = None, 0
         self._dirty = True
+
+    def _finish_releases(self) -> None:
+        for g in self.grippers:
+            if g.release_time > 0.0 and g.release_elapsed >= g.release_time:
+                self.release(g)
 
     def move_to(self, gripper: Gripper, target, speed: float | None = None) -> None:
         """Queue a straight move of the handle to ``target`` (3,) m at ``speed`` m/s."""
@@ -300,10 +348,14 @@ class Control:
 
     def advance(self, dt: float) -> np.ndarray:
         """Move every handle along its waypoints for ``dt`` s; return (2,MAX_GRIPPERS,3)
-        handle positions at the start and end of the frame."""
-        ends = np.zeros((2, MAX_GRIPPERS, 3), dtype=np.float32)
+        handle positions [m] and grips (:meth:`Gripper.grip`, N/m) at the start and end
+        of the frame, shape (2, MAX_GRIPPERS, 4)."""
+        ends = np.zeros((2, MAX_GRIPPERS, 4), dtype=np.float32)
         for g in self.grippers:
-            ends[0, g.index] = g.position
+            ends[0, g.index, :3] = g.position
+            ends[0, g.index, 3] = g.grip()
+            if g.release_time > 0.0:
+                g.release_elapsed += dt
             budget = g.speed * dt
             while g.waypoints and budget > 0:
                 delta = g.waypoints[0] - g.position
@@ -314,11 +366,14 @@ class Control:
                 else:
                     g.position = g.position + delta * (budget / dist)
                     budget = 0.0
-            ends[1, g.index] = g.position
+            ends[1, g.index, :3] = g.position
+            ends[1, g.index, 3] = g.grip()
         return ends
 
     def sync(self) -> None:
-        """Refresh the device copies of the attachment and enable masks if they changed."""
+        """Refresh the device copies of the attachment and enable masks if they changed
+        (and detach the particles of a release that has run its course)."""
+        self._finish_releases()
         if not self._dirty:
             return
         self._update_tethers()
@@ -331,14 +386,18 @@ class Control:
         self._dirty = False
 
     def _update_tethers(self) -> None:
-        """Anchor every free particle of a garment with grasped particles to its nearest
-        grasped particle along the rest surface (Dijkstra over the springs' rest lengths),
+        """Anchor every free particle of a garment with rigidly grasped particles to its
+        nearest grasped particle along the rest surface (Dijkstra over the springs' rest lengths),
         at that distance [m]: the farthest it may get from the anchor unstretched."""
         from scipy.sparse.csgraph import dijkstra
 
         self.tether[:] = -1
         self.tether_length[:] = 0.0
-        held = np.flatnonzero(self.attach >= 0)
+        # Only under rigid grasps: a tether ends at its anchor's handle point, and a
+        # compliant grasp's particle lags its handle; dragged along the floor, tethers and
+        # the grasp pulled against each other until the simulation diverged.
+        compliant = [g.index for g in self.grippers if g.stiffness is not None]
+        held = np.flatnonzero((self.attach >= 0) & ~np.isin(self.attach, compliant))
         if held.size == 0:
             return
         dist, _, source = dijkstra(

@@ -360,15 +360,17 @@ class Solver:
         velocities and contact counts (device copies) and the grippers' motion."""
         self._copy_frame(state.x, state.v, self._contacts, self._frame_x, self._frame_v,
                          self._frame_contacts, self.schedule is SpringSchedule.SERIAL)
-        grippers = [(g.position.copy(), [w.copy() for w in g.waypoints]) for g in control.grippers]
+        grippers = [(g.position.copy(), [w.copy() for w in g.waypoints], g.release_elapsed)
+                    for g in control.grippers]
         return grippers, self._read, self._counts_of
 
     def _restore_frame(self, saved, state: State, control: Control) -> None:
         grippers, self._read, self._counts_of = saved
         self._copy_frame(self._frame_x, self._frame_v, self._frame_contacts, state.x, state.v,
                          self._contacts, self.schedule is SpringSchedule.SERIAL)
-        for g, (position, waypoints) in zip(control.grippers, grippers):
+        for g, (position, waypoints, elapsed) in zip(control.grippers, grippers):
             g.position, g.waypoints[:] = position.copy(), [w.copy() for w in waypoints]
+            g.release_elapsed = elapsed
         self._built_for = None  # built for positions of the run undone
 
     def _run_frame(self, state_out: State, control: Control, dt: float) -> None:
@@ -415,8 +417,8 @@ class Solver:
             return cfg.substeps
         speed = self.max_speeds(state, control).astype(np.float64)
         if control.grippers:
-            speed = np.maximum(speed, float(np.linalg.norm(handles[1] - handles[0], axis=-1)
-                                            .max()) / dt)
+            travel = np.linalg.norm(handles[1, :, :3] - handles[0, :, :3], axis=-1)
+            speed = np.maximum(speed, float(travel.max()) / dt)
         speed = speed + float(np.linalg.norm(self.model.gravity)) * dt
         if not np.all(np.isfinite(speed)):
             return cfg.max_substeps  # the divergence check after the frame reports it
