@@ -254,6 +254,11 @@ class RetrievalConfig:
             Layers rest one contact distance apart (~2 cm at ``--resolution-scale 2``,
             the paper's PhysX ~8 mm), so a radius between centres would reach the layer
             below in the paper and never here; between surfaces it does in both.
+        grasp_stiffness: N/m of the grasp, shared by the particles it holds (None: a
+            rigid grasp, ``Control.grasp(stiffness=...)``). A rigid grasp pushes what is in
+            its way with unbounded force: random sofa pick-and-places crushed cloth
+            against the pile and, let go, threw it metres up (a quarter of them). 500 N/m
+            holds a 0.2 kg garment 4 mm below the handle.
         snap_distance: m; an action point farther than this from every garment grasps
             nothing.
         speed: gripper speed, m/s.
@@ -262,6 +267,8 @@ class RetrievalConfig:
             lowest particle is this high above the floor of ``target_region`` (or rests on
             something), then releases: a garment dropped from the carry height swings
             and lands half outside the region.
+        release_time: s over which a compliant grasp loosens when it lets go
+            (``Control.release(duration=...)``), part of ``release_settle_time``.
         release_settle_time: s simulated after a release.
     """
 
@@ -269,18 +276,25 @@ class RetrievalConfig:
     waypoints: tuple[tuple[float | None, float | None, float | None], ...]
     target_region: Region
     grasp_radius: float = 0.02
+    grasp_stiffness: float | None = 500.0
     snap_distance: float = 0.05
     speed: float = 0.6
     place_lift: float = 0.15
     release_clearance: float = 0.05
+    release_time: float = 0.2
     release_settle_time: float = 1.0
 
     def __post_init__(self):
         _require(0 < self.place_lift < 1, "place_lift must be in (0, 1) m")
         _require(len(self.waypoints) > 0, "a retrieval needs at least one waypoint")
         _require(0 < self.grasp_radius < 0.2, "grasp_radius must be in (0, 0.2) m")
+        _require(self.grasp_stiffness is None or (math.isfinite(self.grasp_stiffness)
+                                                  and self.grasp_stiffness > 0),
+                 "grasp_stiffness must be None or > 0 N/m")
         _require(0 < self.speed <= 5, "speed must be in (0, 5] m/s")
         _require(self.release_settle_time >= 0, "release_settle_time must be >= 0 s")
+        _require(0 <= self.release_time <= self.release_settle_time,
+                 "release_time must be in [0, release_settle_time] s")
         _require(0 <= self.release_clearance < 1, "release_clearance must be in [0, 1) m")
 
 

@@ -330,7 +330,8 @@ class GarmentPileEnv:
         target = int(model.data.particle_garment[nearest])
         held_particles = pile.control.grasp(self._gripper, pile.state, grasp,
                                             self.config.retrieval.grasp_radius,
-                                            between_surfaces=True)
+                                            between_surfaces=True,
+                                            stiffness=self.config.retrieval.grasp_stiffness)
         held = tuple(sorted(set(model.data.particle_garment[held_particles].tolist())))
         return target, held
 
@@ -367,7 +368,7 @@ class GarmentPileEnv:
                     break
         if kind is ActionKind.RETRIEVE and not motion.touched_floor:
             self._lower(held, step)
-        control.release(self._gripper)
+        control.release(self._gripper, duration=rc.release_time)
         for _ in range(round(rc.release_settle_time / FRAME_DT)):
             step()
             if kind is ActionKind.PICK_PLACE and not motion.touched_floor:

@@ -82,8 +82,10 @@ def test_a_retrieval_sets_the_garment_down_before_letting_go(env, start, retriev
     pile = env.pile
     s = pile.model.garment_slice(target)
     frames = []
+    # held: gripping, not yet loosening (a compliant grasp lets go over release_time)
     env.on_frame = lambda t: frames.append((float(pile.state.positions()[s, 2].min()),
-                                            env._gripper.active))
+                                            env._gripper.active
+                                            and env._gripper.release_time == 0.0))
     try:
         assert env.retrieve(point).success
     finally:
@@ -150,7 +152,8 @@ def test_wide_grasp_drags_the_neighbour_out(ti_cpu):
     assert gap.min() < 0.1
     frames = []
     env.on_frame = lambda t: frames.append((float(env.pile.state.positions()[:, 2].min()),
-                                            env._gripper.active))
+                                            env._gripper.active
+                                            and env._gripper.release_time == 0.0))
     out = env.retrieve(a[np.argmin(gap)])
     assert len(out.held) == 2  # both garments came along
     assert out.reason is OutcomeReason.OTHERS_DRAGGED_OUT and out.moved_out

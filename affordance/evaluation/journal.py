@@ -96,8 +96,13 @@ def journal_path(out: os.PathLike | str) -> pathlib.Path:
 
 
 def run_fingerprint(config: EvalConfig) -> str:
-    """A digest of the settings that decide an evaluation's piles."""
+    """A digest of the settings that decide an evaluation's piles and episodes: the
+    evaluation's, and each scene's (its physics and task: a journal of episodes run before
+    the scene's grasp changed is another evaluation's)."""
+    from scenes.config import get_scene
+
     settings = {k: v for k, v in config.to_dict().items() if k not in _NOT_FINGERPRINTED}
+    settings["scene_configs"] = {s: repr(get_scene(s)) for s in config.scenes}
     return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
 
 
