@@ -180,6 +180,10 @@ def make_figures(report, out: os.PathLike | str) -> dict[str, pathlib.Path]:
     if rounds is not None:
         paths["rounds"] = rounds
     for scene, (policy, before, after) in report.heatmaps.items():
+        if after is not None and len(after.points) == 0:
+            # The adaptation left nothing in view (its garments thrown or dragged off the
+            # fixture): no map to draw after it. It stopped a sofa evaluation at its end.
+            after = None
         cam = get_scene(scene).camera
         rows = [("before" if after is not None else "first decision",
                  policy.affordance_maps(before))]

@@ -97,3 +97,28 @@ def test_resume_with_other_settings_is_refused_with_one_line(tmp_path, capsys):
     assert len(err) == 1 and "--resume with other settings" in err[0] and "lr 0.0008 -> 0.01" \
         in err[0], err
     assert T.main(args + ["--epochs", "2", "--resume"]) == 0  # the same settings resume
+
+
+def test_figures_skip_the_after_map_of_an_adaptation_that_left_nothing_in_view(tmp_path):
+    from types import SimpleNamespace
+
+    from affordance import figures as F
+    from affordance.policy import AffordanceMaps
+
+    pts = np.random.default_rng(0).random((40, 3))
+    seen = []
+
+    def maps(obs):
+        if len(obs.points) == 0:
+            raise ValueError("observation points must be (N, 3) with N > 0")
+        seen.append(len(obs.points))
+        return AffordanceMaps(pts, np.linspace(0, 1, len(pts)))
+
+    policy = SimpleNamespace(affordance_maps=maps, name="full")
+    report = SimpleNamespace(
+        results={"sofa": {"full": {"successes": 3, "attempts": 5, "success_rate": 0.6,
+                                   "ci95": [0.23, 0.88]}}},
+        heatmaps={"sofa": (policy, SimpleNamespace(points=pts),
+                           SimpleNamespace(points=np.zeros((0, 3))))})
+    paths = F.make_figures(report, tmp_path)
+    assert paths["heatmap:sofa"].exists() and seen == [40]  # the before map alone
