@@ -11,13 +11,15 @@ whole pile at the release: nothing lifts cloth once the gripper has let go), the
 over frames after the release of the fastest garment's median particle speed, and the
 wall time. ``--json`` prints JSON only.
 
-    python benchmarks/pick_place.py [--scene sofa] [--piles 5] [--per-pile 8] [--json]
+    python benchmarks/pick_place.py [--scene sofa] [--piles 5] [--per-pile 8]
+        [--grasp-stiffness N/m | rigid] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import pathlib
 import sys
@@ -65,7 +67,7 @@ def run_attempt(env, snap, pick, place) -> dict:
 
 
 def main(argv=None) -> int:
-    from scenes.config import scene_names
+    from scenes.config import get_scene, scene_names
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="sofa", choices=scene_names())
@@ -73,6 +75,8 @@ def main(argv=None) -> int:
     p.add_argument("--first-seed", type=int, default=7000)
     p.add_argument("--per-pile", type=int, default=8)
     p.add_argument("--resolution-scale", type=float, default=2.0)
+    p.add_argument("--grasp-stiffness", default=None,
+                   help="N/m, or 'rigid' (default: the scene's RetrievalConfig.grasp_stiffness)")
     p.add_argument("--arch", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
     args = p.parse_args(argv)
@@ -80,13 +84,26 @@ def main(argv=None) -> int:
         p.error("--piles and --per-pile must be >= 1")
     if not args.resolution_scale > 0:
         p.error("--resolution-scale must be > 0")
+    stiffness = args.grasp_stiffness
+    if stiffness is not None and stiffness != "rigid":
+        try:
+            stiffness = float(stiffness)
+        except ValueError:
+            stiffness = -1.0
+        if not (np.isfinite(stiffness) and stiffness > 0):
+            p.error("--grasp-stiffness must be a number of N/m > 0 or 'rigid'")
 
     import taichi_garment as tg
     from affordance.collect_job import sample_pick_place_indices
     from scenes.env import GarmentPileEnv
 
     tg.init(arch=args.arch)
-    env = GarmentPileEnv(args.scene, seed=0, resolution_scale=args.resolution_scale)
+    scene = get_scene(args.scene)
+    if stiffness is not None:
+        grasp = None if stiffness == "rigid" else stiffness
+        scene = scene.replace(retrieval=dataclasses.replace(scene.retrieval,
+                                                            grasp_stiffness=grasp))
+    env = GarmentPileEnv(scene, seed=0, resolution_scale=args.resolution_scale)
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.piles):
         obs = env.reset(seed)
@@ -101,7 +118,8 @@ def main(argv=None) -> int:
     n = len(rows)
     speeds = np.array([r["peak_median_speed"] for r in rows])
     summary = dict(
-        scene=args.scene, resolution_scale=args.resolution_scale, attempts=n,
+        scene=args.scene, resolution_scale=args.resolution_scale,
+        grasp_stiffness=env.config.retrieval.grasp_stiffness, attempts=n,
         verdicts=dict(collections.Counter(r["reason"] for r in rows)),
         success_rate=sum(r["success"] for r in rows) / n,
         thrown=sum(r["thrown"] for r in rows), thrown_rate=sum(r["thrown"] for r in rows) / n,
@@ -111,8 +129,10 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(dict(summary=summary, attempts=rows), indent=1))
         return 0
-    print(f"{args.scene} (scale {args.resolution_scale}): {n} random pick-and-places on "
-          f"{args.piles} piles")
+    grasp = summary["grasp_stiffness"]
+    print(f"{args.scene} (scale {args.resolution_scale}, grasp "
+          f"{'rigid' if grasp is None else f'{grasp:g} N/m'}): {n} random pick-and-places "
+          f"on {args.piles} piles")
     print(f"  judge: pass {summary['success_rate']:.0%}; "
           + ", ".join(f"{k} {v}" for k, v in sorted(summary["verdicts"].items())))
     print(f"  thrown after the release: {summary['thrown']} ({summary['thrown_rate']:.0%})")
