@@ -347,7 +347,7 @@ class Control:
         return np.flatnonzero(self.attach == gripper.index)
 
     def advance(self, dt: float) -> np.ndarray:
-        """Move every handle along its waypoints for ``dt`` s; return (2,MAX_GRIPPERS,3)
+        """Move every handle along its waypoints for ``dt`` s; return the
         handle positions [m] and grips (:meth:`Gripper.grip`, N/m) at the start and end
         of the frame, shape (2, MAX_GRIPPERS, 4)."""
         ends = np.zeros((2, MAX_GRIPPERS, 4), dtype=np.float32)

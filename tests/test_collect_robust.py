@@ -173,6 +173,9 @@ def test_a_pool_collection_stops_on_ctrl_c_delivered_to_any_thread():
 
     from affordance.collect_backends import as_finished
 
+    # Python's own Ctrl-C handler: a test before this one may have run a pool worker's
+    # initialiser in this process, which ignores SIGINT.
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     pool = multiprocessing.get_context("spawn").Pool(2)
     timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()  # before the mask: this thread may take the signal
@@ -184,6 +187,7 @@ def test_a_pool_collection_stops_on_ctrl_c_delivered_to_any_thread():
                 pass
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, handler)
         timer.cancel()
         pool.terminate()
         pool.join()
