@@ -30,6 +30,8 @@ import numpy as np
 # The repository first: this folder's affordance.py (a benchmark) would shadow the package.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from taichi_garment.validation import int_range, positive_float  # noqa: E402
+
 #: m; a particle this far above the whole pile's highest point at the release, after it,
 #: was thrown (the carry lifts a garment 0.15 m above its pick and place points).
 THROWN_RISE = 0.3
@@ -66,32 +68,26 @@ def run_attempt(env, snap, pick, place) -> dict:
                 wall_s=time.perf_counter() - start)
 
 
+def _grasp_stiffness(text: str) -> float | str:
+    """argparse ``type=``: N/m > 0, or ``rigid``."""
+    return text if text == "rigid" else positive_float("N/m or 'rigid'")(text)
+
+
 def main(argv=None) -> int:
     from scenes.config import get_scene, scene_names
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="sofa", choices=scene_names())
-    p.add_argument("--piles", type=int, default=5)
+    p.add_argument("--piles", type=int_range(1), default=5)
     p.add_argument("--first-seed", type=int, default=7000)
-    p.add_argument("--per-pile", type=int, default=8)
-    p.add_argument("--resolution-scale", type=float, default=2.0)
-    p.add_argument("--grasp-stiffness", default=None,
+    p.add_argument("--per-pile", type=int_range(1), default=8)
+    p.add_argument("--resolution-scale", type=positive_float(""), default=2.0)
+    p.add_argument("--grasp-stiffness", type=_grasp_stiffness, default=None,
                    help="N/m, or 'rigid' (default: the scene's RetrievalConfig.grasp_stiffness)")
     p.add_argument("--arch", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON only (stdout)")
     args = p.parse_args(argv)
-    if args.piles < 1 or args.per_pile < 1:
-        p.error("--piles and --per-pile must be >= 1")
-    if not args.resolution_scale > 0:
-        p.error("--resolution-scale must be > 0")
     stiffness = args.grasp_stiffness
-    if stiffness is not None and stiffness != "rigid":
-        try:
-            stiffness = float(stiffness)
-        except ValueError:
-            stiffness = -1.0
-        if not (np.isfinite(stiffness) and stiffness > 0):
-            p.error("--grasp-stiffness must be a number of N/m > 0 or 'rigid'")
 
     import taichi_garment as tg
     from affordance.collect_job import sample_pick_place_indices

@@ -62,4 +62,4 @@ def test_cloth_rising_after_the_release_counts_as_thrown_and_settling_does_not()
 def test_bad_counts_are_one_line_errors():
     out = subprocess.run([sys.executable, str(BENCH), "--piles", "0"], capture_output=True,
                          text=True, timeout=120)
-    assert out.returncode == 2 and "--piles and --per-pile must be >= 1" in out.stderr
+    assert out.returncode == 2 and "--piles: must be an integer >= 1, got '0'" in out.stderr
